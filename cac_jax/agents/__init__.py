@@ -1,0 +1,57 @@
+"""Algorithm registry: `make_agent(name, obs_dim, act_dim, **overrides)`.
+
+Each algorithm module exposes `make(config, obs_dim, act_dim) -> Agent` and `PRESETS`, a dict from
+registry name to its frozen config dataclass. Modules are imported lazily so that importing the
+registry stays cheap and an algorithm's module only loads when used.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+
+# registry name -> module in cac_jax.agents holding PRESETS[name]
+ALGORITHMS = {
+    "csac": "csac",
+    "csac-group": "csac_group",
+    "sac": "sac",
+    "cql-untuned": "cql",
+    "cql-tuned": "cql",
+    "iql": "iql",
+    "td3bc": "td3bc",
+}
+
+
+def available() -> list[str]:
+    """Registry names whose module is importable in this installation."""
+    names = []
+    for name, module in ALGORITHMS.items():
+        try:
+            importlib.import_module(f"cac_jax.agents.{module}")
+        except ModuleNotFoundError:
+            continue
+        names.append(name)
+    return names
+
+
+def get_config(name: str, **overrides):
+    """The preset config of `name` with `overrides` (field=value) applied; unknown names or fields
+    raise ValueError listing what exists."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(available())}")
+    module = importlib.import_module(f"cac_jax.agents.{ALGORITHMS[name]}")
+    config = module.PRESETS[name]
+    fields = {f.name for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"unknown config field(s) {unknown} for algorithm {name!r}; fields: {sorted(fields)}")
+    return dataclasses.replace(config, **overrides)
+
+
+def make_agent(name: str, obs_dim: int, act_dim: int, config=None, **overrides):
+    """Build the registered algorithm `name` (config: a full config, else the preset + overrides)."""
+    if config is None:
+        config = get_config(name, **overrides)
+    elif name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(available())}")
+    module = importlib.import_module(f"cac_jax.agents.{ALGORITHMS[name]}")
+    return module.make(config, obs_dim, act_dim)

@@ -1,0 +1,88 @@
+"""Pieces every agent shares: optimiser states, target updates, entropy tuning, batch sampling."""
+from __future__ import annotations
+
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from cac_jax.types import Dataset, Transition
+
+
+class TrainState(NamedTuple):
+    """One set of parameters and the optimiser state that moves it."""
+
+    params: object
+    opt_state: object
+
+
+def adam(learning_rate: float, grad_clip: Optional[float] = None) -> optax.GradientTransformation:
+    """Adam with an injectable learning rate (so sweeps can vmap over it) and optional clipping."""
+    opt = optax.inject_hyperparams(optax.adam)(learning_rate=learning_rate)
+    if grad_clip is None:
+        return opt
+    return optax.chain(optax.clip_by_global_norm(grad_clip), opt)
+
+
+def create(opt: optax.GradientTransformation, params) -> TrainState:
+    return TrainState(params, opt.init(params))
+
+
+def apply_gradients(opt: optax.GradientTransformation, state: TrainState, grads) -> TrainState:
+    updates, opt_state = opt.update(grads, state.opt_state, state.params)
+    return TrainState(optax.apply_updates(state.params, updates), opt_state)
+
+
+def gradient_step(opt: optax.GradientTransformation, state: TrainState, loss_fn: Callable, *args):
+    """Differentiate `loss_fn(params, *args) -> (loss, aux)` and take one optimiser step.
+
+    Returns (new_state, loss, aux).
+    """
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, *args)
+    return apply_gradients(opt, state, grads), loss, aux
+
+
+def polyak(target_params, online_params, tau: float):
+    """target <- tau * online + (1 - tau) * target."""
+    return optax.incremental_update(online_params, target_params, tau)
+
+
+# --- entropy coefficient -------------------------------------------------------------------
+
+
+def init_log_alpha(init_alpha: float):
+    return {"log_alpha": jnp.log(jnp.asarray(init_alpha, jnp.float32))}
+
+
+def entropy_coef(log_alpha_params):
+    """The current entropy coefficient eta = exp(log_alpha), with no gradient."""
+    return jax.lax.stop_gradient(jnp.exp(log_alpha_params["log_alpha"]))
+
+
+def alpha_loss(log_alpha_params, log_prob, target_entropy: float):
+    """SAC's temperature loss: -log_alpha * (log pi + H_target), log_prob [B] held fixed."""
+    lp = jax.lax.stop_gradient(log_prob)
+    return -jnp.mean(log_alpha_params["log_alpha"] * (lp + target_entropy)), {}
+
+
+def update_entropy(opt, state: TrainState, log_prob, target_entropy: float, autotune: bool):
+    """One temperature step when `autotune`, else unchanged (a static switch: no cond)."""
+    if not autotune:
+        return state, jnp.zeros(())
+    state, loss, _ = gradient_step(opt, state, alpha_loss, log_prob, target_entropy)
+    return state, loss
+
+
+# --- data ------------------------------------------------------------------------------------
+
+
+def sample_batch(dataset: Dataset, key, batch_size: int) -> Transition:
+    """Uniform sample with replacement of `batch_size` rows of `dataset` -> Transition [B, ...]."""
+    idx = jax.random.randint(key, (batch_size,), 0, dataset.rewards.shape[0])
+    return Transition(dataset.observations[idx], dataset.actions[idx], dataset.rewards[idx],
+                      dataset.next_observations[idx], dataset.terminals[idx])
+
+
+def mean_std_stats(prefix: str, x) -> dict:
+    return {f"{prefix}_mean": jnp.mean(x), f"{prefix}_std": jnp.std(x)}

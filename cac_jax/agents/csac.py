@@ -1,0 +1,257 @@
+"""Conformal Soft Actor-Critic (the paper's Algorithm 1).
+
+Every piece is a pure function of (state, batch, key) so it can be imported alone:
+`critic_update`, `actor_update`, `value_update`, `target_update` and `calibration_step`, composed
+by `update`. Hyperparameter defaults are the paper's Table 4.
+
+Choices the paper leaves open (DESIGN.md, "The paper's method, where it is ambiguous"):
+* Value-target scaling y_V' = y_V * clip(1 - q_tilde, min_scale, 1), q_tilde = q_alpha / (std(y_V) + eps).
+  Left unclipped the factor turns negative once q_alpha > std(y_V) and flips the sign of the value
+  target; we clip it to [`value_scale_min`, 1] (default [0, 1]: at most "no value", never "negative
+  value"). The std is over the batch and carries no gradient.
+* Table 4's "conformal penalty scale alpha_q = 10" is unused by Algorithm 1. `alpha_q_mode` picks a reading:
+  - "none" (default, Algorithm 1 as written): alpha_q has no effect.
+  - "cql": a CQL-style critic term alpha_q * mean(relu(gap - q_alpha)), gap = logsumexp_a Q(s, a) - Q(s, a_data),
+    i.e. conservative pressure only where the soft-max over actions exceeds the data action's value by
+    more than the calibrated interval half-width.
+  - "cql_linear": alpha_q * mean(gap - q_tilde), the literal "offset by the normalised width". The
+    offset is constant in the critic parameters, so its gradient is plain CQL with weight alpha_q.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from cac_jax import conformal, networks
+from cac_jax.agents import common, penalties
+from cac_jax.agents.common import TrainState
+from cac_jax.types import Agent, Transition
+
+ALPHA_Q_MODES = ("none", "cql", "cql_linear")
+
+
+@dataclasses.dataclass(frozen=True)
+class CSACConfig:
+    """Conformal SAC hyperparameters (defaults: the paper's Table 4 unless noted).
+
+    gamma: discount. critic_lr / actor_lr / value_lr: Adam step sizes (value_lr is not in Table 4;
+    it follows the Q learning rate). tau: Polyak coefficient of the target V. hidden: MLP widths.
+    alpha: conformal miscoverage (1 - alpha coverage; not in Table 4, 0.1 as in the paper's text).
+    calib_batch: rows of the calibration split scored per calibration (None = all of it).
+    value_scaling: apply y_V' = y_V (1 - q_tilde). value_scale_min: lower clip of that factor.
+    scale_eps: the eps of q_tilde. alpha_q / alpha_q_mode: see the module docstring.
+    cql_num_actions: sampled actions per state for the "cql" readings.
+    init_entropy / autotune_entropy / target_entropy: SAC temperature eta; target_entropy None means -act_dim.
+    """
+
+    gamma: float = 0.99
+    critic_lr: float = 3e-4
+    actor_lr: float = 3e-5
+    value_lr: float = 3e-4
+    entropy_lr: float = 3e-4
+    tau: float = 0.005
+    hidden: tuple = (256, 256)
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    alpha: float = 0.1
+    calib_batch: Optional[int] = None
+    value_scaling: bool = True
+    value_scale_min: float = 0.0
+    scale_eps: float = 1e-6
+    alpha_q: float = 10.0
+    alpha_q_mode: str = "none"
+    cql_num_actions: int = 10
+    init_entropy: float = 1.0
+    autotune_entropy: bool = True
+    target_entropy: Optional[float] = None
+    normalize_states: bool = False
+
+    def validate(self):
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"csac config field 'alpha' must lie in (0, 1), got {self.alpha}")
+        if self.alpha_q_mode not in ALPHA_Q_MODES:
+            raise ValueError(f"csac config field 'alpha_q_mode' must be one of {ALPHA_Q_MODES}, got {self.alpha_q_mode!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"csac config field 'gamma' must lie in [0, 1], got {self.gamma}")
+        if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.alpha):
+            raise ValueError(f"csac config field 'calib_batch'={self.calib_batch} is too small for a finite "
+                             f"conformal quantile at alpha={self.alpha} (needs >= {conformal.min_calibration_size(self.alpha)})")
+        return self
+
+
+class CSACState(NamedTuple):
+    actor: TrainState
+    critic: TrainState  # twin Q, parameters stacked on a leading axis of size 2
+    value: TrainState
+    value_target: object
+    entropy: TrainState
+    q_alpha: jax.Array  # current conformal threshold (0 before the first calibration)
+    step: jax.Array
+
+
+class Nets(NamedTuple):
+    actor: networks.Network
+    critic: networks.Network
+    value: networks.Network
+
+
+def _optimisers(cfg: CSACConfig):
+    return dict(actor=common.adam(cfg.actor_lr), critic=common.adam(cfg.critic_lr),
+                value=common.adam(cfg.value_lr), entropy=common.adam(cfg.entropy_lr))
+
+
+def make_networks(cfg: CSACConfig, obs_dim: int, act_dim: int) -> Nets:
+    return Nets(networks.make_gaussian_actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max),
+                networks.make_q_ensemble(obs_dim, act_dim, cfg.hidden, num=2),
+                networks.make_value(obs_dim, cfg.hidden))
+
+
+def init_state(cfg: CSACConfig, nets: Nets, key) -> CSACState:
+    opts = _optimisers(cfg)
+    actor_key, critic_key, value_key = jax.random.split(key, 3)
+    value_params = nets.value.init(value_key)
+    return CSACState(
+        actor=common.create(opts["actor"], nets.actor.init(actor_key)),
+        critic=common.create(opts["critic"], nets.critic.init(critic_key)),
+        value=common.create(opts["value"], value_params),
+        value_target=value_params,
+        entropy=common.create(opts["entropy"], common.init_log_alpha(cfg.init_entropy)),
+        q_alpha=jnp.zeros((), jnp.float32),
+        step=jnp.zeros((), jnp.int32))
+
+
+def critic_update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key):
+    """Lines 6-9: both Q's regress on y = r + gamma (1 - d) V_target(s') (plus the alpha_q term)."""
+    opt = _optimisers(cfg)["critic"]
+    next_v = nets.value.apply(state.value_target, batch.next_observations)
+    y = jax.lax.stop_gradient(batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_v)
+
+    def loss_fn(params):
+        q = nets.critic.apply(params, batch.observations, batch.actions)  # [2, B]
+        mse = jnp.mean((q - y[None]) ** 2, axis=1)  # per critic
+        loss = jnp.sum(mse)
+        aux = {"critic_loss": loss, **common.mean_std_stats("q", q[0])}
+        if cfg.alpha_q_mode != "none":
+            lse = penalties.cql_logsumexp(key, nets.critic.apply, params, nets.actor.apply,
+                                          state.actor.params, batch.observations,
+                                          batch.next_observations, cfg.cql_num_actions,
+                                          batch.actions.shape[-1])
+            gap = penalties.cql_gap(lse, q)  # [2, B]
+            if cfg.alpha_q_mode == "cql":
+                term = jnp.mean(jax.nn.relu(gap - state.q_alpha))
+            else:
+                term = jnp.mean(gap) - _normalised_width(cfg, state.q_alpha, y)
+            loss = loss + cfg.alpha_q * 2.0 * term
+            aux.update(conformal_penalty=term, cql_gap=jnp.mean(gap))
+        return loss, aux
+
+    critic, _, aux = common.gradient_step(opt, state.critic, loss_fn)
+    return state._replace(critic=critic), aux
+
+
+def actor_update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key):
+    """Lines 10-12: minimise E[eta log pi(a|s) - min(Q1, Q2)(s, a)], a ~ pi reparameterised;
+    then the temperature step when autotuned."""
+    opts = _optimisers(cfg)
+    eta = common.entropy_coef(state.entropy.params)
+
+    def loss_fn(params):
+        mean, log_std = nets.actor.apply(params, batch.observations)
+        action, log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
+        q = nets.critic.apply(state.critic.params, batch.observations, action)
+        return jnp.mean(eta * log_prob - jnp.min(q, axis=0)), log_prob
+
+    actor, loss, log_prob = common.gradient_step(opts["actor"], state.actor, loss_fn)
+    target_entropy = -float(batch.actions.shape[-1]) if cfg.target_entropy is None else cfg.target_entropy
+    entropy, ent_loss = common.update_entropy(opts["entropy"], state.entropy, log_prob, target_entropy,
+                                              cfg.autotune_entropy)
+    return state._replace(actor=actor, entropy=entropy), {
+        "actor_loss": loss, "entropy": -jnp.mean(log_prob), "entropy_loss": ent_loss, "eta": eta}
+
+
+def _normalised_width(cfg: CSACConfig, q_alpha, targets):
+    """q_tilde = q_alpha / (std(targets) + eps), with no gradient."""
+    return jax.lax.stop_gradient(q_alpha / (jnp.std(targets) + cfg.scale_eps))
+
+
+def value_target(cfg: CSACConfig, y_v, q_alpha):
+    """Lines 15-16 with the clip: y_V' = y_V * clip(1 - q_tilde, value_scale_min, 1). [B] -> ([B], q_tilde)."""
+    q_tilde = _normalised_width(cfg, q_alpha, y_v)
+    if not cfg.value_scaling:
+        return y_v, q_tilde
+    factor = jnp.clip(1.0 - q_tilde, cfg.value_scale_min, 1.0)
+    return y_v * factor, q_tilde
+
+
+def value_update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key):
+    """Lines 13-17: V regresses on the conformally scaled y_V = min Q(s, a) - eta log pi(a|s), a ~ pi."""
+    opt = _optimisers(cfg)["value"]
+    eta = common.entropy_coef(state.entropy.params)
+    mean, log_std = nets.actor.apply(state.actor.params, batch.observations)
+    action, log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
+    q_min = jnp.min(nets.critic.apply(state.critic.params, batch.observations, action), axis=0)
+    y_v = jax.lax.stop_gradient(q_min - eta * log_prob)
+    y_scaled, q_tilde = value_target(cfg, y_v, state.q_alpha)
+    y_scaled = jax.lax.stop_gradient(y_scaled)
+
+    def loss_fn(params):
+        v = nets.value.apply(params, batch.observations)
+        return jnp.mean((v - y_scaled) ** 2), v
+
+    value, loss, v = common.gradient_step(opt, state.value, loss_fn)
+    return state._replace(value=value), {"value_loss": loss, "v_mean": jnp.mean(v), "q_tilde": q_tilde,
+                                         "y_v_mean": jnp.mean(y_v), "y_v_scaled_mean": jnp.mean(y_scaled)}
+
+
+def target_update(cfg: CSACConfig, state: CSACState):
+    """Line 18: psi' <- tau psi + (1 - tau) psi'."""
+    return state._replace(value_target=common.polyak(state.value_target, state.value.params, cfg.tau))
+
+
+def calibration_step(cfg: CSACConfig, nets: Nets, state: CSACState, calib, key):
+    """Lines 19-21: q_alpha <- conformal quantile of |Q1(s,a) - (r + gamma (1-d) V_target(s'))| on the
+    held-out calibration split (all of it, or `calib_batch` sampled rows)."""
+    q1 = lambda params, obs, act: nets.critic.apply(params, obs, act)[0]
+    scores = conformal.calibration_scores(q1, state.critic.params, nets.value.apply, state.value_target,
+                                          calib, cfg.gamma, key, cfg.calib_batch)
+    q_alpha = conformal.conformal_quantile(scores, cfg.alpha)
+    return state._replace(q_alpha=q_alpha), {"q_alpha": q_alpha, "calib_score_mean": jnp.mean(scores)}
+
+
+def update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key):
+    """One iteration of Algorithm 1 without the calibration (the trainer calls that every K steps)."""
+    critic_key, actor_key, value_key = jax.random.split(key, 3)
+    state, critic_m = critic_update(cfg, nets, state, batch, critic_key)
+    state, actor_m = actor_update(cfg, nets, state, batch, actor_key)
+    state, value_m = value_update(cfg, nets, state, batch, value_key)
+    state = target_update(cfg, state)
+    state = state._replace(step=state.step + 1)
+    return state, {**critic_m, **actor_m, **value_m, "q_alpha": state.q_alpha}
+
+
+def policy(nets: Nets, params, obs, key=None):
+    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A]."""
+    mean, log_std = nets.actor.apply(params, obs)
+    if key is None:
+        return jnp.tanh(mean)
+    return networks.sample_tanh_gaussian(key, mean, log_std)[0]
+
+
+def make(config: Optional[CSACConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
+    """Conformal SAC as an `Agent`: init(key), update(state, batch, key), calibrate(state, calib, key),
+    policy(params, obs, key=None)."""
+    cfg = (config or CSACConfig()).validate()
+    nets = make_networks(cfg, obs_dim, act_dim)
+    return Agent(
+        name="csac", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
+        init=lambda key: init_state(cfg, nets, key),
+        update=lambda state, batch, key: update(cfg, nets, state, batch, key),
+        calibrate=lambda state, calib, key: calibration_step(cfg, nets, state, calib, key),
+        policy=lambda params, obs, key=None: policy(nets, params, obs, key),
+        policy_params=lambda state: state.actor.params)
+
+
+PRESETS = {"csac": CSACConfig()}

@@ -1,0 +1,172 @@
+"""Soft Actor-Critic with twin Q and target Q networks (Haarnoja et al. 2018, v2 form).
+
+Offline, this is the paper's "SAC" column; online (with a replay buffer) it is what
+`cac_jax.data.generate` trains behavior policies with. The critic update takes an optional
+`critic_penalty(params, state, batch, key) -> (scalar, metrics)`, which is how CQL reuses every
+other piece of this module unchanged.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from cac_jax import networks
+from cac_jax.agents import common
+from cac_jax.agents.common import TrainState
+from cac_jax.types import Agent, Transition, no_calibration
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """gamma, learning rates, tau, widths; defaults follow the paper's Table 4 (actor lr 3e-5) so
+    the offline SAC column is the same recipe as Conformal SAC minus the conformal parts.
+    backup_entropy: subtract eta log pi(a'|s') in the critic target (standard SAC)."""
+
+    gamma: float = 0.99
+    critic_lr: float = 3e-4
+    actor_lr: float = 3e-5
+    entropy_lr: float = 3e-4
+    tau: float = 0.005
+    hidden: tuple = (256, 256)
+    critic_hidden: Optional[tuple] = None  # None: same as hidden
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    init_entropy: float = 1.0
+    autotune_entropy: bool = True
+    target_entropy: Optional[float] = None
+    backup_entropy: bool = True
+    normalize_states: bool = False
+
+    def validate(self):
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"sac config field 'gamma' must lie in [0, 1], got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"sac config field 'tau' must lie in (0, 1], got {self.tau}")
+        return self
+
+
+PRESETS = {
+    "sac": SACConfig(),
+    # Online SAC for behavior policies: the usual 3e-4 everywhere.
+    "sac-online": SACConfig(actor_lr=3e-4),
+}
+
+
+class SACState(NamedTuple):
+    actor: TrainState
+    critic: TrainState  # twin Q stacked on a leading axis
+    critic_target: object
+    entropy: TrainState
+    step: jax.Array
+
+
+class Nets(NamedTuple):
+    actor: networks.Network
+    critic: networks.Network
+
+
+def optimisers(cfg):
+    return dict(actor=common.adam(cfg.actor_lr), critic=common.adam(cfg.critic_lr),
+                entropy=common.adam(cfg.entropy_lr))
+
+
+def make_networks(cfg, obs_dim: int, act_dim: int) -> Nets:
+    return Nets(networks.make_gaussian_actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max),
+                networks.make_q_ensemble(obs_dim, act_dim, cfg.critic_hidden or cfg.hidden, num=2))
+
+
+def init_state(cfg, nets: Nets, key) -> SACState:
+    opts = optimisers(cfg)
+    actor_key, critic_key = jax.random.split(key)
+    critic_params = nets.critic.init(critic_key)
+    return SACState(common.create(opts["actor"], nets.actor.init(actor_key)),
+                    common.create(opts["critic"], critic_params), critic_params,
+                    common.create(opts["entropy"], common.init_log_alpha(cfg.init_entropy)),
+                    jnp.zeros((), jnp.int32))
+
+
+def critic_target(cfg, nets: Nets, state, batch: Transition, key):
+    """y = r + gamma (1 - d) (min_i Q'_i(s', a') - eta log pi(a'|s')), a' ~ pi(.|s'). [B], no gradient."""
+    mean, log_std = nets.actor.apply(state.actor.params, batch.next_observations)
+    next_action, next_log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
+    next_q = jnp.min(nets.critic.apply(state.critic_target, batch.next_observations, next_action), axis=0)
+    if cfg.backup_entropy:
+        next_q = next_q - common.entropy_coef(state.entropy.params) * next_log_prob
+    return jax.lax.stop_gradient(batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_q)
+
+
+def critic_update(cfg, nets: Nets, state, batch: Transition, key,
+                  critic_penalty: Optional[Callable] = None):
+    """Both critics regress on `critic_target`; `critic_penalty` (CQL's) is added to the loss."""
+    target_key, penalty_key = jax.random.split(key)
+    y = critic_target(cfg, nets, state, batch, target_key)
+
+    def loss_fn(params):
+        q = nets.critic.apply(params, batch.observations, batch.actions)  # [2, B]
+        td = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
+        aux = {"critic_loss": td, **common.mean_std_stats("q", q[0]), "target_mean": jnp.mean(y)}
+        if critic_penalty is None:
+            return td, aux
+        penalty, penalty_metrics = critic_penalty(params, q, state, batch, penalty_key)
+        return td + penalty, {**aux, **penalty_metrics}
+
+    critic, _, aux = common.gradient_step(optimisers(cfg)["critic"], state.critic, loss_fn)
+    return state._replace(critic=critic), aux
+
+
+def actor_update(cfg, nets: Nets, state, batch: Transition, key):
+    """minimise E[eta log pi(a|s) - min_i Q_i(s, a)], a ~ pi reparameterised; then the temperature."""
+    opts = optimisers(cfg)
+    eta = common.entropy_coef(state.entropy.params)
+
+    def loss_fn(params):
+        mean, log_std = nets.actor.apply(params, batch.observations)
+        action, log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
+        q = nets.critic.apply(state.critic.params, batch.observations, action)
+        return jnp.mean(eta * log_prob - jnp.min(q, axis=0)), log_prob
+
+    actor, loss, log_prob = common.gradient_step(opts["actor"], state.actor, loss_fn)
+    target_entropy = -float(batch.actions.shape[-1]) if cfg.target_entropy is None else cfg.target_entropy
+    entropy, ent_loss = common.update_entropy(opts["entropy"], state.entropy, log_prob, target_entropy,
+                                              cfg.autotune_entropy)
+    return state._replace(actor=actor, entropy=entropy), {
+        "actor_loss": loss, "entropy": -jnp.mean(log_prob), "entropy_loss": ent_loss, "eta": eta}
+
+
+def target_update(cfg, state):
+    return state._replace(critic_target=common.polyak(state.critic_target, state.critic.params, cfg.tau))
+
+
+def make_update(cfg, nets: Nets, critic_penalty: Optional[Callable] = None):
+    """update(state, batch, key) -> (state, metrics): critic, actor (+ temperature), targets."""
+
+    def update(state, batch: Transition, key):
+        critic_key, actor_key = jax.random.split(key)
+        state, critic_m = critic_update(cfg, nets, state, batch, critic_key, critic_penalty)
+        state, actor_m = actor_update(cfg, nets, state, batch, actor_key)
+        state = target_update(cfg, state)
+        return state._replace(step=state.step + 1), {**critic_m, **actor_m}
+
+    return update
+
+
+def policy(nets: Nets, params, obs, key=None):
+    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A]."""
+    mean, log_std = nets.actor.apply(params, obs)
+    if key is None:
+        return jnp.tanh(mean)
+    return networks.sample_tanh_gaussian(key, mean, log_std)[0]
+
+
+def make(config: Optional[SACConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
+    cfg = (config or SACConfig()).validate()
+    nets = make_networks(cfg, obs_dim, act_dim)
+    return Agent(name="sac", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
+                 init=lambda key: init_state(cfg, nets, key),
+                 update=make_update(cfg, nets),
+                 calibrate=no_calibration,
+                 policy=lambda params, obs, key=None: policy(nets, params, obs, key),
+                 policy_params=lambda state: state.actor.params)

@@ -1,0 +1,137 @@
+"""Split-conformal prediction for Q-values.
+
+The threshold (DESIGN.md section 4) is the k-th smallest of n calibration scores with
+k = ceil((n + 1)(1 - alpha)), and +inf when k > n. Two traps are avoided on purpose:
+* floating-point ceil: (n + 1) * (1 - alpha) evaluated in floats is off by one for many pairs
+  (n = 999, alpha = 0.18 gives 820.0000000000001 -> 821). We compute k = (n + 1) - floor((n + 1) alpha)
+  with integer arithmetic when alpha is a Python number, and with a rounding guard when alpha is a
+  traced array (a vmapped hyperparameter grid).
+* library quantiles: `np.quantile(..., method="higher")` at level k/n picks the (k+1)-th value and
+  `jnp.quantile` clips levels above 1. We sort and index instead.
+"""
+from __future__ import annotations
+
+from fractions import Fraction
+from functools import partial
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+
+# Static alphas are read as the nearest fraction with denominator <= 10**4 (exact for up to four
+# decimal digits); (n mod q) * p then stays far below the int32 limit.
+_MAX_DENOMINATOR = 10 ** 4
+
+
+def conformal_rank(n, alpha):
+    """k = ceil((n + 1)(1 - alpha)), the 1-based rank of the conformal threshold.
+
+    n: int or int array (any shape); alpha: Python float (exact) or float array (guarded).
+    Returns int32 with n's shape. k > n means the threshold is +inf.
+    """
+    n = jnp.asarray(n, jnp.int32)
+    big_n = n + 1
+    if isinstance(alpha, (float, int, Fraction)) and not isinstance(alpha, bool):
+        frac = Fraction(str(alpha) if isinstance(alpha, float) else alpha).limit_denominator(_MAX_DENOMINATOR)
+        p, q = frac.numerator, frac.denominator
+        # floor(N p / q) without overflow: N = a q + b  ->  a p + floor(b p / q).
+        floor_na = (big_n // q) * p + ((big_n % q) * p) // q
+    else:
+        alpha = jnp.asarray(alpha, jnp.float32)
+        prod = big_n.astype(jnp.float32) * alpha
+        nearest = jnp.round(prod)
+        # float32 error of (N * alpha) is a few ulps of the product; within that band the user
+        # meant the integer (alpha = 0.18 with N = 1000 means exactly 180).
+        guard = 8.0 * jnp.finfo(jnp.float32).eps * jnp.maximum(prod, 1.0)
+        floor_na = jnp.where(jnp.abs(prod - nearest) <= guard, nearest, jnp.floor(prod)).astype(jnp.int32)
+    return big_n - floor_na
+
+
+def conformal_quantile(scores, alpha, mask=None):
+    """Exact split-conformal threshold.
+
+    scores: [n] nonconformity scores (padded entries allowed when `mask` is given).
+    alpha: miscoverage in (0, 1); Python float or a scalar array.
+    mask: optional [n] bool, True for valid entries; then n = mask.sum().
+    Returns a scalar: the k-th smallest valid score, k = ceil((n+1)(1-alpha)), or +inf if k > n.
+    Works under jit and vmap.
+    """
+    scores = jnp.asarray(scores, jnp.float32)
+    if mask is None:
+        n = scores.shape[-1]
+        sorted_scores = jnp.sort(scores, axis=-1)
+    else:
+        mask = jnp.asarray(mask, bool)
+        n = jnp.sum(mask, axis=-1)
+        sorted_scores = jnp.sort(jnp.where(mask, scores, jnp.inf), axis=-1)
+    k = conformal_rank(n, alpha)
+    index = jnp.clip(k - 1, 0, scores.shape[-1] - 1)
+    value = jnp.take_along_axis(sorted_scores, jnp.asarray(index)[..., None], axis=-1)[..., 0]
+    return jnp.where(k > n, jnp.inf, value)
+
+
+def min_calibration_size(alpha) -> int:
+    """Smallest n for which the conformal threshold at `alpha` is finite (k <= n)."""
+    n = 1
+    while int(conformal_rank(n, alpha)) > n:
+        n += 1
+    return n
+
+
+def residual_scores(q_values, rewards, terminals, next_values, gamma):
+    """Nonconformity scores |Q(s, a) - (r + gamma (1 - d) V(s'))|. All inputs [n] -> [n]."""
+    return jnp.abs(q_values - (rewards + gamma * (1.0 - terminals) * next_values))
+
+
+def calibration_scores(q1_fn: Callable, q1_params, v_fn: Callable, v_params, calib, gamma,
+                       key=None, batch_size: Optional[int] = None):
+    """Scores on the calibration split (all of it, or `batch_size` rows sampled with replacement).
+
+    q1_fn(params, obs [n, obs_dim], act [n, act_dim]) -> [n]; v_fn(params, obs) -> [n];
+    calib: anything with observations/actions/rewards/next_observations/terminals fields.
+    """
+    obs, act, rew, next_obs, term = (calib.observations, calib.actions, calib.rewards,
+                                     calib.next_observations, calib.terminals)
+    if batch_size is not None:
+        if key is None:
+            raise ValueError("calibration with batch_size needs a key")
+        idx = jax.random.randint(key, (batch_size,), 0, rew.shape[0])
+        obs, act, rew, next_obs, term = (x[idx] for x in (obs, act, rew, next_obs, term))
+    next_v = jax.lax.stop_gradient(v_fn(v_params, next_obs))
+    q1 = jax.lax.stop_gradient(q1_fn(q1_params, obs, act))
+    return residual_scores(q1, rew, term, next_v, gamma)
+
+
+@partial(jax.jit, static_argnames=("q1_fn", "v_fn", "batch_size"))
+def calibrate(q1_fn: Callable, q1_params, v_fn: Callable, v_params, calib, alpha, gamma,
+              key=None, batch_size: Optional[int] = None):
+    """The jit-compiled calibration step of Algorithm 1 (lines 19-21).
+
+    Residuals |Q1(s,a) - (r + gamma (1-d) V_target(s'))| on the calibration split -> q_alpha.
+    `q1_fn` and `v_fn` are static (hashable, created once); parameters and data are arguments.
+    Returns (q_alpha scalar, scores [n or batch_size]).
+    """
+    scores = calibration_scores(q1_fn, q1_params, v_fn, v_params, calib, gamma, key, batch_size)
+    return conformal_quantile(scores, alpha), scores
+
+
+def empirical_coverage(test_scores, threshold, mask=None):
+    """Fraction of test scores inside the interval (score <= threshold). [m] -> scalar."""
+    inside = (jnp.asarray(test_scores) <= threshold).astype(jnp.float32)
+    if mask is None:
+        return jnp.mean(inside)
+    mask = jnp.asarray(mask, jnp.float32)
+    return jnp.sum(inside * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def coverage_distribution(n: int, alpha: float):
+    """Beta(k, n + 1 - k): the law of coverage conditional on the calibration set.
+
+    Returns (a, b, mean) with mean = k / (n + 1) in [1 - alpha, 1 - alpha + 1/(n+1)).
+    """
+    k = int(conformal_rank(n, alpha))
+    return k, n + 1 - k, k / (n + 1)
+
+
+__all__ = ["conformal_rank", "conformal_quantile", "min_calibration_size", "residual_scores",
+           "calibration_scores", "calibrate", "empirical_coverage", "coverage_distribution"]
