@@ -157,9 +157,10 @@ def validate_arrays(arrays: Mapping[str, np.ndarray], source, *,
         with np.errstate(over="ignore"):
             bad = ~np.isfinite(values.astype(np.float32, copy=False))
         if bad.any():
-            row = _first_row(bad)
-            raise DatasetError(source, f"field {key!r} has non-finite values (NaN/inf in float32) "
-                                       f"{int(bad.sum())} time(s), first at row {row}", field=key)
+            rows = bad.reshape(bad.shape[0], -1).any(axis=1)
+            raise DatasetError(source, f"field {key!r} has non-finite values (NaN/inf as float32) "
+                                       f"in {int(rows.sum())} row(s), first at row "
+                                       f"{int(np.argmax(rows))}", field=key)
 
     for key in FLAG_KEYS:
         if key not in arrays:
