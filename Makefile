@@ -1,0 +1,40 @@
+# Two set-up commands work on a fresh clone: `make test` and `make train ENV=hopper-medium`.
+# Both create .venv and install the project into it when needed.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+ENV ?= hopper-medium
+ALGO ?= csac
+SEEDS ?= 4
+STEPS ?= 100000
+ARGS ?=
+
+.PHONY: install test train dataset bench bench-quick coverage ood bangbang reproduce clean-venv
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest tests
+
+train: $(STAMP)
+	$(PY) -m experiments.train --env $(ENV) --algo $(ALGO) --seeds $(SEEDS) --steps $(STEPS) $(ARGS)
+
+dataset: $(STAMP)
+	$(PY) -m experiments.make_dataset $(ENV) $(ARGS)
+
+bench: $(STAMP)
+	$(PY) -m experiments.bench $(ARGS)
+
+bench-quick: $(STAMP)
+	$(PY) -m experiments.bench --quick $(ARGS)
+
+clean-venv:
+	rm -rf $(VENV)

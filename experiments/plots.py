@@ -1,0 +1,66 @@
+"""PNG plots of a run directory's metrics.csv and eval.csv (matplotlib, no display needed)."""
+from __future__ import annotations
+
+import csv
+import os
+from collections import defaultdict
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def read_csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _by_seed(rows, field):
+    curves = defaultdict(lambda: ([], []))
+    for row in rows:
+        if row.get(field, "") == "":
+            continue
+        xs, ys = curves[int(row["seed"])]
+        xs.append(int(row["step"]))
+        ys.append(float(row[field]))
+    return curves
+
+
+def plot_field(rows, field, title, path, ylabel=None):
+    """One line per seed of `field` against the update step. Returns False if `field` is absent."""
+    curves = _by_seed(rows, field)
+    if not curves:
+        return False
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for seed, (xs, ys) in sorted(curves.items()):
+        ax.plot(xs, ys, label=f"seed {seed}", lw=1.2)
+    ax.set_xlabel("update step")
+    ax.set_ylabel(ylabel or field)
+    ax.set_title(title)
+    if len(curves) <= 8:
+        ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def plot_run(run_dir: str) -> list[str]:
+    """Write q_alpha.png, q_mean.png, eval_score.png (where the data exists); return their paths."""
+    written = []
+    metrics_path = os.path.join(run_dir, "metrics.csv")
+    if os.path.exists(metrics_path):
+        rows = read_csv(metrics_path)
+        for field, title in (("q_alpha", "conformal threshold q_alpha"), ("q_tilde", "scaled width q_tilde"),
+                             ("q_mean", "mean Q on training batches")):
+            out = os.path.join(run_dir, f"{field}.png")
+            if plot_field(rows, field, title, out):
+                written.append(out)
+    eval_path = os.path.join(run_dir, "eval.csv")
+    if os.path.exists(eval_path):
+        out = os.path.join(run_dir, "eval_score.png")
+        if plot_field(read_csv(eval_path), "normalized_score", "evaluation (D4RL-normalised)", out):
+            written.append(out)
+    return written

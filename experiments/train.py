@@ -1,0 +1,303 @@
+"""Train an offline agent on a dataset, with many seeds in one compiled program.
+
+    python -m experiments.train --env hopper-medium --algo csac --seeds 4 --steps 100000
+
+The driver runs the trainer's scan body in chunks (`--chunk` updates each, one compiled program
+reused for every chunk): a progress bar with ETA, periodic evaluation, an orbax checkpoint per
+chunk, `--resume` from the last one. The run directory holds config.json, metrics.csv, eval.csv,
+summary.json, the checkpoints and PNG plots.
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from cac_jax import agents, normalization
+from cac_jax.checkpoint import Checkpointer
+from cac_jax.data import load_dataset, split_by_episode
+from cac_jax.data.registry import ENV_OF_DATASET
+from cac_jax.train import RunState, TrainConfig, make_trainer, validate_data
+from cac_jax.types import Dataset, OfflineData
+from experiments.plots import plot_run
+
+# metrics whose non-finiteness means the run diverged
+LOSS_KEYS = ("critic_loss", "actor_loss", "value_loss")
+
+
+class RunDiverged(RuntimeError):
+    pass
+
+
+def parse_overrides(items):
+    """['alpha=0.2', 'hidden=(64, 64)'] -> {'alpha': 0.2, 'hidden': (64, 64)} (Python literals)."""
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set expects field=value, got {item!r}")
+        field, text = item.split("=", 1)
+        try:
+            out[field.strip()] = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            out[field.strip()] = text  # a bare string such as alpha_q_mode=cql
+    return out
+
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", required=True, help="project dataset name (hopper-medium, ...), a D4RL .hdf5 file, "
+                   "a Minari directory or a local Minari id")
+    p.add_argument("--algo", default="csac", help=f"one of {', '.join(agents.ALGORITHMS)}")
+    p.add_argument("--seeds", type=int, default=4, help="independent seeds, vmapped in one program")
+    p.add_argument("--seed", type=int, default=0, help="base seed; run i uses PRNGKey(seed + i)")
+    p.add_argument("--steps", type=int, default=100_000, help="gradient updates per seed")
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--calib-every", type=int, default=50, help="updates between recalibrations")
+    p.add_argument("--log-every", type=int, default=1000, help="metric stride (multiple of --calib-every)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="updates per compiled chunk (multiple of --log-every; default ~steps/20)")
+    p.add_argument("--calib-ratio", type=float, default=0.1, help="fraction of transitions held out, by episode")
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override an algorithm config field")
+    p.add_argument("--eval-every", type=int, default=None, help="updates between evaluations (default: 5 per run)")
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-backend", default="auto", choices=("auto", "mjx", "gym"))
+    p.add_argument("--eval-env", default=None, help="environment for evaluation (default: from the dataset name)")
+    p.add_argument("--no-eval", action="store_true")
+    p.add_argument("--run-dir", default=None, help="default runs/<env>-<algo>-s<seeds>")
+    p.add_argument("--resume", action="store_true", help="continue from the run directory's last checkpoint")
+    p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
+    return p
+
+
+def resolve_chunk(args) -> int:
+    chunk = args.chunk
+    if chunk is None:
+        blocks = max(1, args.steps // args.log_every)
+        chunk = args.log_every * max(1, math.ceil(blocks / 20))
+        while args.steps % chunk:
+            chunk -= args.log_every
+    if chunk <= 0 or chunk % args.log_every or args.steps % chunk:
+        raise ValueError(f"--chunk={chunk} must be a positive multiple of --log-every={args.log_every} "
+                         f"that divides --steps={args.steps}")
+    return chunk
+
+
+def eval_env_of(args) -> str | None:
+    if args.no_eval:
+        return None
+    if args.eval_env:
+        return args.eval_env
+    if args.env in ENV_OF_DATASET:
+        return ENV_OF_DATASET[args.env]
+    raise ValueError(f"cannot tell which environment evaluates {args.env!r}: pass --eval-env or --no-eval")
+
+
+def prepare(args):
+    """Everything that can fail on bad input, before anything is compiled."""
+    if args.seeds <= 0:
+        raise ValueError(f"--seeds must be positive, got {args.seeds}")
+    train_cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, calib_every=args.calib_every,
+                            log_every=args.log_every).validate()
+    chunk = resolve_chunk(args)
+    algo_cfg = agents.get_config(args.algo, **parse_overrides(args.set)).validate()
+    env_name = eval_env_of(args)
+    dataset = load_dataset(args.env)
+    data = split_by_episode(dataset, calib_ratio=args.calib_ratio, seed=args.split_seed)
+    data = OfflineData(*(Dataset(*(np.asarray(x) for x in d)) for d in data))
+    stats = (normalization.fit(data.train) if getattr(algo_cfg, "normalize_states", False)
+             else normalization.identity(data.train.obs_dim))
+    data = normalization.normalise(data, stats)
+    agent = agents.make_agent(args.algo, data.train.obs_dim, data.train.act_dim, config=algo_cfg)
+    validate_data(agent, train_cfg, data)
+    return train_cfg, chunk, algo_cfg, env_name, data, stats, agent
+
+
+def run_config_dict(args, train_cfg, algo_cfg, chunk, data):
+    return {"env": args.env, "algo": args.algo, "seeds": args.seeds, "seed": args.seed,
+            "train": dataclasses.asdict(train_cfg), "algo_config": dataclasses.asdict(algo_cfg),
+            "chunk": chunk, "calib_ratio": args.calib_ratio, "split_seed": args.split_seed,
+            "train_size": data.train.size, "calib_size": data.calib.size,
+            "jax": jax.__version__, "device": jax.devices()[0].device_kind}
+
+
+def check_resume_config(run_dir, config):
+    with open(os.path.join(run_dir, "config.json")) as f:
+        old = json.load(f)
+    for field in ("env", "algo", "seeds", "seed", "train", "algo_config", "chunk", "calib_ratio", "split_seed"):
+        if json.dumps(old.get(field), sort_keys=True) != json.dumps(config.get(field), sort_keys=True):
+            raise ValueError(f"--resume: {field!r} differs from the run directory's config.json "
+                             f"({old.get(field)!r} there, {config.get(field)!r} now)")
+
+
+class CsvLog:
+    """Append-only CSV whose header is fixed by its first row; rows beyond a step can be dropped
+    (on resume, anything written after the last checkpoint is discarded and redone)."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def truncate_after(self, step):
+        if not os.path.exists(self.path):
+            return
+        with open(self.path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        keep = [r for r in rows if int(r["step"]) <= step]
+        self._write(keep, "w")
+
+    def append(self, rows):
+        self._write(rows, "a")
+
+    def _write(self, rows, mode):
+        if not rows:
+            if mode == "w" and os.path.exists(self.path):
+                os.remove(self.path)
+            return
+        exists = os.path.exists(self.path) and mode == "a"
+        fields = list(rows[0].keys())
+        if exists:
+            with open(self.path, newline="") as f:
+                fields = next(csv.reader(f))
+        with open(self.path, mode, newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+            if not exists:
+                writer.writeheader()
+            writer.writerows(rows)
+
+
+def metric_rows(metrics, start_step_rows=None):
+    """{name: [S, blocks]} -> one dict per (seed, block)."""
+    host = {k: np.asarray(v) for k, v in metrics.items()}
+    seeds, blocks = host["step"].shape
+    rows = []
+    for b in range(blocks):
+        for s in range(seeds):
+            row = {"step": int(host["step"][s, b]), "seed": s}
+            row.update({k: float(v[s, b]) for k, v in sorted(host.items()) if k != "step"})
+            rows.append(row)
+    return rows
+
+
+def check_finite(metrics, step):
+    for key in LOSS_KEYS:
+        if key in metrics and not np.all(np.isfinite(np.asarray(metrics[key]))):
+            bad = np.where(~np.isfinite(np.asarray(metrics[key])))
+            raise RunDiverged(f"non-finite {key} in the chunk ending at update {step} (seed(s) "
+                              f"{sorted(set(bad[0].tolist()))}); the last good checkpoint is kept")
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        train_cfg, chunk, algo_cfg, env_name, data, stats, agent = prepare(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    run_dir = args.run_dir or os.path.join("runs", f"{os.path.basename(args.env).split('.')[0]}-{args.algo}-s{args.seeds}")
+    os.makedirs(run_dir, exist_ok=True)
+    config = run_config_dict(args, train_cfg, algo_cfg, chunk, data)
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    metrics_log, eval_log = CsvLog(os.path.join(run_dir, "metrics.csv")), CsvLog(os.path.join(run_dir, "eval.csv"))
+
+    trainer = make_trainer(agent, train_cfg)
+    blocks_per_chunk = chunk // train_cfg.log_every
+    init = jax.jit(jax.vmap(trainer.init))
+    run_chunk = jax.jit(jax.vmap(lambda s, d: trainer.run_blocks(s, d, blocks_per_chunk), in_axes=(0, None)))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seed, args.seed + args.seeds))
+    state = init(keys)
+    data_dev = jax.device_put(data)
+
+    done = 0
+    if args.resume and ckpt.latest_step() is not None:
+        check_resume_config(run_dir, config)
+        done = ckpt.latest_step()
+        state = ckpt.restore(state)
+        metrics_log.truncate_after(done)
+        eval_log.truncate_after(done)
+        print(f"resuming {run_dir} from update {done}")
+    else:
+        if ckpt.latest_step() is not None:
+            print(f"error: {run_dir} already holds a run; pass --resume or another --run-dir", file=sys.stderr)
+            return 2
+        for log in (metrics_log, eval_log):
+            log.truncate_after(-1)
+    with open(os.path.join(run_dir, "config.json"), "w") as f:
+        json.dump(config, f, indent=2)
+    np.savez(os.path.join(run_dir, "obs_normalization.npz"), mean=stats.mean, std=stats.std)
+
+    policy = normalization.wrap_policy(agent.policy, stats)
+    eval_every = args.eval_every or max(chunk, (args.steps // 5) // chunk * chunk)
+    eval_key = jax.random.PRNGKey(10_000 + args.seed)
+
+    def evaluate_now(step):
+        if env_name is None:
+            return None
+        from cac_jax.evaluate import evaluate_seeds
+        params = jax.vmap(agent.policy_params)(state)
+        result = evaluate_seeds(policy, params, env_name, args.eval_episodes, eval_key, backend=args.eval_backend)
+        rows = [{"step": step, "seed": s, "return_mean": float(result.mean_return[s]),
+                 "return_std": float(result.std_return[s]), "normalized_score": float(result.normalized_mean[s])}
+                for s in range(args.seeds)]
+        eval_log.append(rows)
+        return result
+
+    chunks_run = 0
+    last_eval = None
+    with tqdm(total=args.steps, initial=done, unit="upd", unit_scale=True, desc=f"{args.algo} x{args.seeds}",
+              dynamic_ncols=True) as bar:
+        while done < args.steps:
+            if args.stop_after_chunks is not None and chunks_run >= args.stop_after_chunks:
+                print(f"stopping after {chunks_run} chunk(s) as asked (resume with --resume)")
+                return 0
+            new_state, metrics = run_chunk(state, data_dev)
+            metrics = jax.device_get(metrics)
+            step = done + chunk
+            try:
+                check_finite(metrics, step)
+            except RunDiverged as err:
+                print(f"error: {err}", file=sys.stderr)
+                return 3
+            state, done = new_state, step
+            metrics_log.append(metric_rows(metrics))
+            if done % eval_every == 0 or done == args.steps:
+                last_eval = evaluate_now(done)
+            ckpt.save(done, state)
+            chunks_run += 1
+            bar.update(chunk)
+            postfix = {"q_alpha": float(np.mean(metrics["q_alpha"][:, -1]))} if "q_alpha" in metrics else {}
+            if last_eval is not None:
+                postfix["score"] = float(np.mean(last_eval.normalized_mean))
+            bar.set_postfix(postfix)
+
+    summary = {"steps": done, "seeds": args.seeds, "run_dir": run_dir}
+    if last_eval is None and env_name is not None:
+        last_eval = evaluate_now(done)
+    if last_eval is not None:
+        scores = np.asarray(last_eval.normalized_mean, np.float64)
+        summary.update(env=env_name, eval_episodes=args.eval_episodes,
+                       normalized_score_mean=float(scores.mean()), normalized_score_std=float(scores.std()),
+                       normalized_score_per_seed=scores.tolist(),
+                       return_mean=float(np.mean(last_eval.mean_return)))
+        print(f"final D4RL-normalised score on {env_name}: {scores.mean():.1f} +- {scores.std():.1f} "
+              f"over {args.seeds} seed(s) x {args.eval_episodes} episodes")
+    with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    plots = plot_run(run_dir)
+    ckpt.close()
+    print(f"run directory: {run_dir} ({', '.join(os.path.basename(p) for p in plots)})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
