@@ -1,0 +1,402 @@
+"""D4RL-style datasets made by the project itself (DESIGN.md, "How the originals were made").
+
+Two stages, both compiled programs on the accelerator:
+
+1. `train_behavior`: online SAC (the library's own `cac_jax.agents.sac` updates, preset
+   "sac-online") in the vmapped MJX env, `num_envs` environments stepping together, a replay buffer
+   that keeps every transition ever collected (it *is* the medium-replay dataset), and actor
+   snapshots every `snapshot_every` env steps, each evaluated. `expert` = the final policy,
+   `medium` = the snapshot whose evaluated return is nearest one third of expert's, `random` =
+   the untrained initial policy.
+2. `rollout`: 1000-step episodes of a committed policy with actions *sampled* from the stochastic
+   policy, `num_envs` streams side by side, written as D4RL-layout hdf5 (`infos/qpos`, `infos/qvel`,
+   `metadata/`) into the cache. Deterministic for a seed on each backend: MJX (GPU) or Gymnasium
+   (C MuJoCo on the CPU).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import time
+from typing import NamedTuple, Optional
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cac_jax.agents import sac
+from cac_jax.types import Transition
+
+MAX_EPISODE_STEPS = 1000
+POLICIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
+                            "datasets", "policies")
+CARDS_DIR = os.path.join(os.path.dirname(POLICIES_DIR), "cards")
+
+
+@dataclasses.dataclass(frozen=True)
+class BehaviorConfig:
+    """env: hopper / halfcheetah / walker2d. num_envs: parallel MJX envs. env_steps: transitions
+    collected in total (all envs). start_steps: initial transitions with uniform random actions.
+    updates_per_step: SAC updates per vector step (num_envs transitions). snapshot_every: env steps
+    between actor snapshots (each evaluated on `eval_episodes` episodes)."""
+
+    env: str = "hopper"
+    num_envs: int = 16
+    env_steps: int = 1_000_000
+    start_steps: int = 10_000
+    updates_per_step: int = 16
+    batch_size: int = 256
+    snapshot_every: int = 20_000
+    eval_episodes: int = 10
+    seed: int = 0
+    hidden: tuple = (256, 256)
+    max_seconds: Optional[float] = None  # stop early (at a snapshot) once training took this long
+
+    def validate(self):
+        for name in ("num_envs", "env_steps", "updates_per_step", "batch_size", "snapshot_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"behavior config field {name!r} must be positive")
+        if self.snapshot_every % self.num_envs or self.start_steps % self.num_envs:
+            raise ValueError("behavior config: 'snapshot_every' and 'start_steps' must be multiples of 'num_envs'")
+        if self.env_steps % self.snapshot_every:
+            raise ValueError("behavior config: 'env_steps' must be a multiple of 'snapshot_every'")
+        if self.start_steps % self.snapshot_every:
+            raise ValueError("behavior config: 'start_steps' must be a multiple of 'snapshot_every'")
+        return self
+
+
+class Buffer(NamedTuple):
+    """Every transition collected, as [T, E, ...] (vector step t, env e)."""
+
+    observations: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    next_observations: jax.Array
+    terminals: jax.Array
+    timeouts: jax.Array
+    qpos: jax.Array
+    qvel: jax.Array
+
+
+class Collector(NamedTuple):
+    env_state: object  # batched brax State
+    episode_step: jax.Array  # [E] int32
+
+
+def _select_reset(done, reset_state, state):
+    def pick(r, s):
+        return jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), r, s)
+    return jax.tree.map(pick, reset_state, state)
+
+
+def make_env_stepper(env, num_envs: int):
+    """step(collector, actions [E, A], key) -> (collector, record dict of [E, ...]): one vector step
+    with 1000-step time limits and auto-reset; the record holds the pre-reset next observation."""
+    v_step, v_reset = jax.vmap(env.step), jax.vmap(env.reset)
+
+    def reset(key):
+        return Collector(v_reset(jax.random.split(key, num_envs)), jnp.zeros((num_envs,), jnp.int32))
+
+    def step(collector: Collector, actions, key):
+        before = collector.env_state
+        after = v_step(before, actions)
+        ep_step = collector.episode_step + 1
+        terminal = after.done > 0.5
+        timeout = jnp.logical_and(ep_step >= MAX_EPISODE_STEPS, ~terminal)
+        record = dict(observations=before.obs, actions=actions, rewards=after.reward,
+                      next_observations=after.obs, terminals=terminal, timeouts=timeout,
+                      qpos=before.pipeline_state.qpos, qvel=before.pipeline_state.qvel)
+        done = jnp.logical_or(terminal, timeout)
+        fresh = reset(key)
+        env_state = _select_reset(done, fresh.env_state, after)
+        return Collector(env_state, jnp.where(done, 0, ep_step)), record
+
+    return reset, step
+
+
+def _buffer_like(env, steps: int, num_envs: int) -> Buffer:
+    nq, nv = env.sys.nq, env.sys.nv
+    o, a = env.observation_size, env.action_size
+    z = lambda *shape, dtype=jnp.float32: jnp.zeros((steps, num_envs) + shape, dtype)
+    return Buffer(z(o), z(a), z(), z(o), z(dtype=bool), z(dtype=bool), z(nq), z(nv))
+
+
+def _sample_from_buffer(buffer: Buffer, filled, key, batch_size: int) -> Transition:
+    t_key, e_key = jax.random.split(key)
+    t = jax.random.randint(t_key, (batch_size,), 0, filled)
+    e = jax.random.randint(e_key, (batch_size,), 0, buffer.rewards.shape[1])
+    return Transition(buffer.observations[t, e], buffer.actions[t, e], buffer.rewards[t, e],
+                      buffer.next_observations[t, e], buffer.terminals[t, e].astype(jnp.float32))
+
+
+class BehaviorRun(NamedTuple):
+    snapshots: list  # [(env_steps, actor params, eval return mean)]
+    buffer: Buffer  # every transition, [T, E, ...] numpy
+    config: BehaviorConfig
+    seconds: float
+
+
+def train_behavior(cfg: BehaviorConfig, progress: bool = True) -> BehaviorRun:
+    """Online SAC in the MJX env; see the module docstring. Returns snapshots and the full buffer."""
+    from tqdm.auto import tqdm
+
+    from cac_jax.envs import make_env
+    from cac_jax.evaluate import evaluate
+
+    cfg.validate()
+    env = make_env(cfg.env)
+    agent_cfg = dataclasses.replace(sac.PRESETS["sac-online"], hidden=cfg.hidden)
+    agent = sac.make(agent_cfg, env.observation_size, env.action_size)
+    E = cfg.num_envs
+    total_t = cfg.env_steps // E
+    chunk_t = cfg.snapshot_every // E
+    reset, env_step = make_env_stepper(env, E)
+
+    key = jax.random.PRNGKey(cfg.seed)
+    init_key, reset_key, run_key = jax.random.split(key, 3)
+    agent_state = agent.init(init_key)
+    collector = reset(reset_key)
+    buffer = _buffer_like(env, total_t, E)
+
+    def iteration(carry, t, learn: bool):
+        agent_state, collector, buffer = carry
+        it_key = jax.random.fold_in(run_key, t)
+        act_key, env_key, upd_key = jax.random.split(it_key, 3)
+        if learn:
+            actions = agent.policy(agent_state.actor.params, collector.env_state.obs, act_key)
+        else:
+            actions = jax.random.uniform(act_key, (E, env.action_size), minval=-1.0, maxval=1.0)
+        collector, record = env_step(collector, actions, env_key)
+        buffer = Buffer(*(b.at[t].set(record[name]) for name, b in zip(Buffer._fields, buffer)))
+        if learn:
+            def one_update(state, k):
+                batch_key, step_key = jax.random.split(k)
+                batch = _sample_from_buffer(buffer, t + 1, batch_key, cfg.batch_size)
+                return agent.update(state, batch, step_key)
+            agent_state, metrics = jax.lax.scan(one_update, agent_state,
+                                                jax.random.split(upd_key, cfg.updates_per_step))
+            metrics = jax.tree.map(jnp.mean, metrics)
+        else:
+            metrics = {}
+        return (agent_state, collector, buffer), (record["rewards"], metrics)
+
+    def make_chunk(learn):
+        def chunk(carry, t0):
+            return jax.lax.scan(lambda c, t: iteration(c, t, learn), carry, t0 + jnp.arange(chunk_t))
+        return jax.jit(chunk)
+
+    chunks = {False: make_chunk(False), True: make_chunk(True)}
+    snapshots = [(0, agent_state.actor.params, None)]
+    carry = (agent_state, collector, buffer)
+    eval_key = jax.random.PRNGKey(cfg.seed + 1)
+    start = time.time()
+    bar = tqdm(total=cfg.env_steps, unit="env-step", unit_scale=True, desc=f"SAC {cfg.env}", disable=not progress)
+    for c in range(total_t // chunk_t):
+        learn = c * cfg.snapshot_every >= cfg.start_steps
+        carry, (rewards, metrics) = chunks[learn](carry, jnp.int32(c * chunk_t))
+        steps_done = (c + 1) * cfg.snapshot_every
+        params = carry[0].actor.params
+        result = evaluate(agent.policy, params, cfg.env, cfg.eval_episodes, eval_key, backend="mjx")
+        snapshots.append((steps_done, jax.device_get(params), float(result.mean_return)))
+        bar.update(cfg.snapshot_every)
+        bar.set_postfix(ret=f"{result.mean_return:.0f}",
+                        q=f"{float(np.mean(metrics['q_mean'])):.0f}" if metrics else "-")
+        if cfg.max_seconds is not None and time.time() - start > cfg.max_seconds:
+            print(f"stopping at {steps_done} env steps: --max-seconds {cfg.max_seconds} reached")
+            break
+    bar.close()
+    filled = len(snapshots) - 1  # chunks actually run
+    buffer = jax.device_get(jax.tree.map(lambda x: x[:filled * chunk_t], carry[2]))
+    snapshots[0] = (0, jax.device_get(snapshots[0][1]), None)
+    return BehaviorRun(snapshots, Buffer(*(np.asarray(x) for x in buffer)), cfg, time.time() - start)
+
+
+def choose_levels(run: BehaviorRun):
+    """(random, medium, expert) snapshot indices: expert = last, medium = nearest expert/3 by the
+    evaluated return (excluding the untrained one), random = the untrained policy."""
+    returns = np.array([r if r is not None else np.nan for _, _, r in run.snapshots])
+    expert = len(run.snapshots) - 1
+    target = returns[expert] / 3.0
+    candidates = np.arange(1, expert)
+    medium = int(candidates[np.nanargmin(np.abs(returns[candidates] - target))])
+    return 0, medium, expert
+
+
+def replay_until(buffer: Buffer, env_steps: int, num_envs: int) -> dict:
+    """The medium-replay transitions: every vector step before `env_steps`, env stream by env
+    stream (so episodes are contiguous); each stream's cut-off tail is marked as a timeout."""
+    t = env_steps // num_envs
+    out = {}
+    for name in Buffer._fields:
+        x = np.asarray(getattr(buffer, name))[:t]  # [t, E, ...]
+        out[name] = np.swapaxes(x, 0, 1).reshape((-1,) + x.shape[2:])
+    tail = np.zeros((num_envs, t), bool)
+    tail[:, -1] = True
+    out["timeouts"] = np.logical_or(out["timeouts"], tail.reshape(-1) & ~out["terminals"])
+    return out
+
+
+# --- committed behavior policies -----------------------------------------------------------------
+
+
+def policy_path(env: str, level: str) -> str:
+    return os.path.join(POLICIES_DIR, f"{env}-{level}.msgpack")
+
+
+def save_policy(path: str, params, info: dict) -> str:
+    """Write actor params (msgpack) and a JSON side-car; returns the params' sha256."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    blob = flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        f.write(blob)
+    os.replace(tmp, path)
+    digest = hashlib.sha256(blob).hexdigest()
+    with open(path.replace(".msgpack", ".json"), "w") as f:
+        json.dump({**info, "sha256": digest}, f, indent=2)
+    return digest
+
+
+def load_policy(env: str, level: str):
+    """(actor params, sha256, info) of a committed behavior policy."""
+    path = policy_path(env, level)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no behavior policy {path}; train one on a GPU with "
+                                f"`python -m experiments.make_dataset --train-behavior {env}`")
+    with open(path, "rb") as f:
+        blob = f.read()
+    with open(path.replace(".msgpack", ".json")) as f:
+        info = json.load(f)
+    return flax.serialization.msgpack_restore(blob), hashlib.sha256(blob).hexdigest(), info
+
+
+def behavior_policy_fn(env_name: str, hidden=(256, 256)):
+    """The policy function matching committed actor params (a SAC tanh-Gaussian actor)."""
+    from cac_jax.envs import ENV_CLASSES  # noqa: F401
+    from cac_jax.data.validate import ENV_DIMS
+    obs_dim, act_dim = ENV_DIMS[env_name]
+    nets = sac.make_networks(dataclasses.replace(sac.PRESETS["sac-online"], hidden=hidden), obs_dim, act_dim)
+    return lambda params, obs, key=None: sac.policy(nets, params, obs, key)
+
+
+# --- rollouts ----------------------------------------------------------------------------------
+
+
+def rollout_mjx(env_name: str, policy, params, num_transitions: int, num_envs: int, seed: int) -> dict:
+    """`num_envs` streams of num_transitions / num_envs steps each, actions sampled from the policy
+    (key=seed), auto-reset at termination or 1000 steps; returns D4RL arrays, stream by stream."""
+    from cac_jax.envs import make_env
+
+    if num_transitions % num_envs:
+        raise ValueError("num_transitions must be a multiple of num_envs")
+    env = make_env(env_name)
+    steps = num_transitions // num_envs
+    reset, env_step = make_env_stepper(env, num_envs)
+    key = jax.random.PRNGKey(seed)
+    reset_key, run_key = jax.random.split(key)
+
+    @jax.jit
+    def run(params, collector):
+        def body(c, t):
+            act_key, env_key = jax.random.split(jax.random.fold_in(run_key, t))
+            actions = policy(params, c.env_state.obs, act_key)
+            return env_step(c, actions, env_key)
+        return jax.lax.scan(body, collector, jnp.arange(steps))[1]
+
+    record = jax.device_get(run(params, reset(reset_key)))
+    out = {name: np.swapaxes(np.asarray(x), 0, 1).reshape((-1,) + np.shape(x)[2:]) for name, x in record.items()}
+    tail = np.zeros((num_envs, steps), bool)
+    tail[:, -1] = True
+    out["timeouts"] = np.logical_or(out["timeouts"], tail.reshape(-1) & ~out["terminals"])
+    return out
+
+
+def rollout_gym(env_name: str, policy, params, num_transitions: int, num_envs: int, seed: int) -> dict:
+    """The same recipe in Gymnasium (C MuJoCo on the CPU): `num_envs` streams stepped together,
+    the policy jitted on the batch of their observations."""
+    from cac_jax.envs import make_env
+
+    if num_transitions % num_envs:
+        raise ValueError("num_transitions must be a multiple of num_envs")
+    steps = num_transitions // num_envs
+    envs = [make_env(env_name, backend="gym") for _ in range(num_envs)]
+    act = jax.jit(policy)
+    obs = np.stack([e.reset(seed=seed * 100_003 + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    ep_step = np.zeros(num_envs, np.int64)
+    rec = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals",
+                           "timeouts", "qpos", "qvel")}
+    key = jax.random.PRNGKey(seed)
+    for t in range(steps):
+        actions = np.asarray(act(params, jnp.asarray(obs), jax.random.fold_in(key, t)))
+        row = {k: [] for k in rec}
+        for i, e in enumerate(envs):
+            data = e.unwrapped.data
+            row["qpos"].append(np.array(data.qpos))
+            row["qvel"].append(np.array(data.qvel))
+            next_obs, reward, terminated, truncated, _ = e.step(actions[i])
+            ep_step[i] += 1
+            timeout = (ep_step[i] >= MAX_EPISODE_STEPS or truncated) and not terminated
+            for k, v in (("observations", obs[i]), ("actions", actions[i]), ("rewards", reward),
+                         ("next_observations", next_obs), ("terminals", terminated), ("timeouts", timeout)):
+                row[k].append(v)
+            if terminated or timeout:
+                next_obs, _ = e.reset()
+                ep_step[i] = 0
+            obs[i] = next_obs
+        for k in rec:
+            rec[k].append(np.asarray(row[k]))
+    for e in envs:
+        e.close()
+    out = {k: np.swapaxes(np.stack(v), 0, 1).reshape((num_transitions,) + np.shape(v[0])[1:]) for k, v in rec.items()}
+    out["terminals"] = out["terminals"].astype(bool)
+    out["timeouts"] = out["timeouts"].astype(bool)
+    tail = np.zeros((num_envs, steps), bool)
+    tail[:, -1] = True
+    out["timeouts"] = np.logical_or(out["timeouts"], tail.reshape(-1) & ~out["terminals"])
+    return {k: (v.astype(np.float32) if v.dtype == np.float64 else v) for k, v in out.items()}
+
+
+def episode_returns(arrays: dict) -> np.ndarray:
+    ends = np.logical_or(arrays["terminals"], arrays["timeouts"])
+    ids = np.concatenate([[0], np.cumsum(ends)[:-1]])
+    return np.bincount(ids, weights=arrays["rewards"].astype(np.float64))
+
+
+def dataset_card(name: str, arrays: dict, recipe: dict) -> dict:
+    """The card's fields (also written into the hdf5's metadata/ group)."""
+    from cac_jax.envs import normalized_score
+
+    env = name.split("-")[0]
+    returns = episode_returns(arrays)
+    return {"name": name, "env": env, "env_version": "v5", **recipe,
+            "transitions": int(arrays["rewards"].shape[0]), "episodes": int(returns.shape[0]),
+            "return_mean": float(returns.mean()), "return_std": float(returns.std()),
+            "return_min": float(returns.min()), "return_max": float(returns.max()),
+            "normalized_mean": float(np.mean(normalized_score(env, returns))),
+            "terminals": int(np.sum(arrays["terminals"])), "timeouts": int(np.sum(arrays["timeouts"]))}
+
+
+def write_dataset(name: str, arrays: dict, recipe: dict, path: Optional[str] = None) -> dict:
+    """Atomically write the D4RL-layout file into the cache and the card into datasets/cards/."""
+    from cac_jax.data.hdf5_d4rl import write_d4rl_hdf5
+    from cac_jax.data.paths import dataset_path
+
+    card = dataset_card(name, arrays, recipe)
+    path = str(path or dataset_path(name))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    main = {k: arrays[k] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    main["infos/qpos"], main["infos/qvel"] = arrays["qpos"], arrays["qvel"]
+    write_d4rl_hdf5(path, main, card)
+    os.makedirs(CARDS_DIR, exist_ok=True)
+    with open(os.path.join(CARDS_DIR, f"{name}.json"), "w") as f:
+        json.dump(card, f, indent=2)
+    return card
+
+
+def concat_arrays(*parts: dict) -> dict:
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+

@@ -1,0 +1,154 @@
+"""Make the project's D4RL-style datasets.
+
+    python -m experiments.make_dataset hopper-medium                 # roll out a committed policy
+    python -m experiments.make_dataset --train-behavior hopper       # GPU: train behavior policies,
+                                                                     # commit them, write all 5 kinds
+Kinds: random, medium, expert (1M transitions rolled out of datasets/policies/<env>-<kind>.msgpack),
+medium-expert (medium + expert), medium-replay (every transition the behavior run collected until
+the medium snapshot: it needs that run, so it is written by --train-behavior).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+from cac_jax.data import generate
+from cac_jax.data.paths import dataset_path
+from cac_jax.data.registry import ENV_OF_DATASET, set_dataset_maker
+
+ROLLOUT_KINDS = ("random", "medium", "expert")
+
+
+def resolve_backend(backend: str) -> str:
+    if backend == "auto":
+        return "mjx" if jax.default_backend() == "gpu" else "gym"
+    return backend
+
+
+def rollout_kind(env: str, kind: str, transitions: int, num_envs: int, seed: int, backend: str) -> dict:
+    params, digest, info = generate.load_policy(env, kind)
+    policy = generate.behavior_policy_fn(env, tuple(info.get("hidden", (256, 256))))
+    fn = generate.rollout_mjx if backend == "mjx" else generate.rollout_gym
+    start = time.time()
+    arrays = fn(env, policy, params, transitions, num_envs, seed)
+    recipe = {"recipe": f"rollout of the {kind} behavior policy, actions sampled from the stochastic policy",
+              "seed": seed, "backend": backend, "num_streams": num_envs, "policy_sha256": digest,
+              "policy_env_steps": info.get("env_steps"), "policy_eval_return": info.get("eval_return"),
+              "reference_returns": info.get("reference_returns"), "seconds": round(time.time() - start, 1)}
+    return arrays, recipe
+
+
+def make_named(name: str, path=None, transitions: int = 1_000_000, num_envs: int = None, seed: int = 0,
+               backend: str = "auto") -> dict:
+    """Write dataset `name` (e.g. hopper-medium) into the cache; return its card."""
+    if name not in ENV_OF_DATASET:
+        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(ENV_OF_DATASET)}")
+    env, kind = ENV_OF_DATASET[name], name[len(ENV_OF_DATASET[name]) + 1:]
+    backend = resolve_backend(backend)
+    num_envs = num_envs or (1000 if backend == "mjx" else 10)
+    if kind in ROLLOUT_KINDS:
+        arrays, recipe = rollout_kind(env, kind, transitions, num_envs, seed, backend)
+    elif kind == "medium-expert":
+        parts = [rollout_kind(env, k, transitions, num_envs, seed + i, backend) for i, k in enumerate(("medium", "expert"))]
+        arrays = generate.concat_arrays(parts[0][0], parts[1][0])
+        recipe = {"recipe": "medium + expert, concatenated", "parts": [p[1] for p in parts]}
+    else:
+        raise FileNotFoundError(f"{name}: medium-replay is the behavior run's own replay buffer; make it with "
+                                f"`python -m experiments.make_dataset --train-behavior {env}` (GPU)")
+    return generate.write_dataset(name, arrays, recipe, path)
+
+
+def train_behavior(args) -> None:
+    """Train, pick levels, commit policies + a learning curve, write all five datasets."""
+    cfg = generate.BehaviorConfig(env=args.train_behavior, num_envs=args.num_envs, env_steps=args.env_steps,
+                                  updates_per_step=args.updates_per_step, snapshot_every=args.snapshot_every,
+                                  start_steps=args.start_steps, seed=args.seed,
+                                  max_seconds=args.max_seconds).validate()
+    run = generate.train_behavior(cfg)
+    idx = generate.choose_levels(run)
+    env = cfg.env
+    from cac_jax.evaluate import evaluate
+    policy = generate.behavior_policy_fn(env, cfg.hidden)
+    refs = {}
+    for level, i in zip(ROLLOUT_KINDS, idx):
+        res = evaluate(policy, run.snapshots[i][1], env, 100, jax.random.PRNGKey(123), backend="mjx",
+                       deterministic=False)
+        refs[level] = {"return_mean": float(res.mean_return), "return_std": float(res.std_return),
+                       "normalized": float(res.normalized_mean), "episodes": 100, "stochastic": True}
+    for level, i in zip(ROLLOUT_KINDS, idx):
+        steps, params, ret = run.snapshots[i]
+        generate.save_policy(generate.policy_path(env, level), params, {
+            "env": env, "level": level, "env_steps": steps, "eval_return": ret, "hidden": list(cfg.hidden),
+            "behavior_config": dataclasses.asdict(cfg), "gpu_seconds": round(run.seconds, 1),
+            "device": jax.devices()[0].device_kind, "reference_returns": refs})
+    os.makedirs(generate.POLICIES_DIR, exist_ok=True)
+    with open(os.path.join(generate.POLICIES_DIR, f"{env}-learning-curve.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["env_steps", "eval_return_deterministic"])
+        for steps, _, ret in run.snapshots:
+            w.writerow([steps, "" if ret is None else f"{ret:.2f}"])
+    print(json.dumps({"env": env, "seconds": round(run.seconds, 1), "levels": dict(zip(ROLLOUT_KINDS, idx)),
+                      "references": refs}, indent=1))
+    if args.write_datasets:
+        medium_steps = run.snapshots[idx[1]][0]
+        replay = generate.replay_until(run.buffer, medium_steps, cfg.num_envs)
+        card = generate.write_dataset(f"{env}-medium-replay", replay, {
+            "recipe": "every transition of the behavior run until the medium snapshot", "seed": cfg.seed,
+            "behavior_config": dataclasses.asdict(cfg), "until_env_steps": medium_steps})
+        print(f"{env}-medium-replay: {card['transitions']} transitions, normalized {card['normalized_mean']:.1f}")
+        for kind in ("random", "medium", "expert", "medium-expert"):
+            card = make_named(f"{env}-{kind}", transitions=args.transitions, backend="mjx")
+            print(f"{env}-{kind}: {card['transitions']} transitions, {card['episodes']} episodes, "
+                  f"normalized {card['normalized_mean']:.1f}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", nargs="?", help="dataset to make, e.g. hopper-medium")
+    p.add_argument("--train-behavior", metavar="ENV", help="train behavior policies for ENV (GPU)")
+    p.add_argument("--env-steps", type=int, default=1_000_000)
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--updates-per-step", type=int, default=16)
+    p.add_argument("--snapshot-every", type=int, default=20_000)
+    p.add_argument("--start-steps", type=int, default=20_000)
+    p.add_argument("--max-seconds", type=float, default=None, help="stop behavior training after this long")
+    p.add_argument("--write-datasets", action="store_true", help="with --train-behavior: write all five datasets")
+    p.add_argument("--transitions", type=int, default=1_000_000)
+    p.add_argument("--streams", type=int, default=None, help="parallel rollout streams (default 1000 mjx / 10 gym)")
+    p.add_argument("--backend", default="auto", choices=("auto", "mjx", "gym"))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="overwrite an existing dataset")
+    args = p.parse_args(argv)
+    try:
+        if args.train_behavior:
+            train_behavior(args)
+            return 0
+        if not args.name:
+            p.error("name a dataset or pass --train-behavior ENV")
+        if dataset_path(args.name).exists() and not args.force:
+            print(f"{dataset_path(args.name)} exists (pass --force to remake it)")
+            return 0
+        card = make_named(args.name, transitions=args.transitions, num_envs=args.streams, seed=args.seed,
+                          backend=args.backend)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(json.dumps(card, indent=1))
+    return 0
+
+
+def install_maker():
+    """Let `load_dataset` make a missing project dataset on demand (used by experiments.train)."""
+    set_dataset_maker(lambda name, path: make_named(name, path))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
