@@ -199,6 +199,8 @@ def check_finite(metrics, step):
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    from experiments.make_dataset import install_maker
+    install_maker()  # a missing project dataset is generated from the committed behavior policies
     try:
         train_cfg, chunk, algo_cfg, env_name, data, stats, agent = prepare(args)
     except (ValueError, FileNotFoundError) as err:
