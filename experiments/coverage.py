@@ -64,19 +64,18 @@ def host_rank(n: int, alpha) -> int:
     return math.ceil((n + 1) * (1 - Fraction(str(alpha))))
 
 
-def shifted_quantile(cal_scores, alpha, rank_offset: int = 0):
+def shifted_quantile(cal_scores, alpha, rank_offset=0):
     """The split-conformal threshold (rank_offset=0: `conformal.conformal_quantile`, the code under
-    test) or a deliberately wrong one, the (k + rank_offset)-th smallest score (+inf beyond n)."""
-    if rank_offset == 0:
-        return conformal.conformal_quantile(cal_scores, alpha)
+    test) or a deliberately wrong one, the (k + rank_offset)-th smallest score (+inf beyond n).
+    rank_offset may be traced (one compiled program serves every offset)."""
     n = cal_scores.shape[-1]
-    k = host_rank(n, alpha) + rank_offset
-    if k > n:
-        return jnp.asarray(jnp.inf)
-    return jnp.sort(cal_scores)[k - 1]
+    k = host_rank(n, alpha) + jnp.asarray(rank_offset, jnp.int32)
+    shifted = jnp.sort(cal_scores)[jnp.clip(k - 1, 0, n - 1)]
+    shifted = jnp.where(k > n, jnp.inf, shifted)
+    return jnp.where(rank_offset == 0, conformal.conformal_quantile(cal_scores, alpha), shifted)
 
 
-@partial(jax.jit, static_argnames=("n_calib", "num_splits", "alpha", "rank_offset", "batch_size"))
+@partial(jax.jit, static_argnames=("n_calib", "num_splits", "alpha", "batch_size"))
 def split_coverage(key, scores, n_calib: int, num_splits: int, alpha: float, rank_offset: int = 0,
                    batch_size: int = 64):
     """R random splits of a pool of N scores into n_calib calibration and N - n_calib test points.
@@ -175,7 +174,7 @@ def theorem1_check(coverage, n: int, m: int, alpha: float, cond_coverage=None, z
     return out
 
 
-@partial(jax.jit, static_argnames=("sampler", "cdf", "n_calib", "num_splits", "alpha", "rank_offset"))
+@partial(jax.jit, static_argnames=("sampler", "cdf", "n_calib", "num_splits", "alpha"))
 def fresh_conditional_coverage(key, sampler, cdf, n_calib: int, num_splits: int, alpha: float, rank_offset: int = 0):
     """F(threshold) for R calibration sets drawn afresh from a known law: the exact conditional
     coverage, Beta(k, n+1-k) distributed. (Splits of one fixed pool do not give that law: there the
@@ -246,14 +245,17 @@ def theorem2_table(result: dict, n_calib: int, alpha: float, method: str, num_gr
 
     Mondrian: [1 - alpha, 1 - alpha + mean_R 1/(n_j + 1)] (exact). Pinball: 1 - alpha +- eps_j with
     eps_j = J / ((n + 1) P(G_j)) (J = num_groups_dim, P(G_j) = p_group[j], the pool frequency).
-    Groups that fell back to the marginal threshold in any split are flagged (no per-group guarantee).
+    Splits in which a group fell back to the marginal threshold are left out of its mean (their rate
+    is reported): the guarantee holds conditionally on the group sizes, so for the remaining splits.
     """
     res = {k: np.asarray(v, np.float64) for k, v in result.items()}
     r, num = res["group_cov"].shape
     rows = []
     for j in range(num):
         cov = res["group_cov"][:, j]
-        ok = np.isfinite(cov)
+        # splits where the group fell back to the marginal threshold (too few calibration points) are
+        # left out: given the group sizes, Mondrian's guarantee holds exactly for every other split
+        ok = np.isfinite(cov) & (res["fallback"][:, j] == 0)
         mean, se = float(np.mean(cov[ok])), float(np.std(cov[ok], ddof=1) / math.sqrt(max(ok.sum(), 2)))
         marg = res["marginal_cov"][:, j][ok]
         if method == "mondrian":
@@ -265,7 +267,7 @@ def theorem2_table(result: dict, n_calib: int, alpha: float, method: str, num_gr
         fallback = float(np.mean(res["fallback"][:, j]))
         rows.append(dict(group=names[j] if names else j, method=method, mean_n_cal=float(res["n_cal"][:, j].mean()),
                          mean_m_test=float(res["m_test"][:, j].mean()), coverage=mean, se=se, lower=lo, upper=hi,
-                         eps=eps, within=bool(lo - z * se <= mean <= hi + z * se) and fallback == 0.0,
+                         eps=eps, within=bool(lo - z * se <= mean <= hi + z * se),
                          fallback_rate=fallback, marginal_coverage=float(np.mean(marg)),
                          marginal_se=float(np.std(marg, ddof=1) / math.sqrt(max(marg.size, 2))),
                          marginal_undercovers=bool(np.mean(marg) < 1.0 - alpha - z * np.std(marg, ddof=1) / math.sqrt(max(marg.size, 2))),
@@ -348,9 +350,10 @@ def make_agent_for(algo: str, config, obs_dim: int, act_dim: int, train=None, al
     return agents.make_agent(algo, obs_dim, act_dim, config=config)
 
 
-def load_run(run_dir: str, seed_index: int = 0) -> RunArtifacts:
+def load_run(run_dir: str, seed_index: int = 0, env_name: Optional[str] = None) -> RunArtifacts:
     """A run directory of `experiments.train`: config.json, obs_normalization.npz, checkpoints/.
-    Reproduces the run's split (same dataset, calib_ratio, split_seed) and restores the last checkpoint."""
+    Reproduces the run's split (same dataset, calib_ratio, split_seed) and restores the last checkpoint.
+    env_name: the environment of (c) when the dataset name does not say it (a file path)."""
     from cac_jax import normalization
     from cac_jax.checkpoint import Checkpointer
     from cac_jax.data import load_dataset, split_by_episode
@@ -363,8 +366,13 @@ def load_run(run_dir: str, seed_index: int = 0) -> RunArtifacts:
         config = json.load(f)
     algo = config["algo"]
     algo_cfg = _config_from_json(algo, config["algo_config"])
-    data = split_by_episode(load_dataset(config["env"]), calib_ratio=config["calib_ratio"], seed=config["split_seed"])
+    full = load_dataset(config["env"])
+    data = split_by_episode(full, calib_ratio=config["calib_ratio"], seed=config["split_seed"])
     data = OfflineData(*(Dataset(*(np.asarray(x) for x in d)) for d in data))
+    # the calibration split's file rows: the same split of a dataset whose observations are row numbers
+    numbered = full._replace(observations=np.arange(full.size, dtype=np.float64)[:, None])
+    calib_rows = np.asarray(split_by_episode(numbered, calib_ratio=config["calib_ratio"],
+                                             seed=config["split_seed"]).calib.observations[:, 0]).astype(np.int64)
     norm = np.load(os.path.join(run_dir, "obs_normalization.npz"))
     stats_ = normalization.ObsStats(norm["mean"], norm["std"])
     data = normalization.normalise(data, stats_)
@@ -379,10 +387,18 @@ def load_run(run_dir: str, seed_index: int = 0) -> RunArtifacts:
     run_state = ckpt.restore(like)
     ckpt.close()
     state = jax.tree.map(lambda x: x[seed_index], run_state.agent)
-    env_name = ENV_OF_DATASET.get(config["env"])
+    env_name = env_name or ENV_OF_DATASET.get(config["env"]) or config.get("eval_env")
     file = str(dataset_path(config["env"])) if config["env"] in ENV_OF_DATASET else (
         config["env"] if str(config["env"]).endswith((".hdf5", ".h5")) else None)
-    return RunArtifacts(agent, state, data, stats_, env_name, file, None, None,
+    qpos = qvel = None
+    if file is not None and os.path.exists(file):
+        import h5py
+        with h5py.File(file, "r") as f:
+            # rows align with the loaded dataset only if the loader kept every row
+            if "infos/qpos" in f and "infos/qvel" in f and f["infos/qpos"].shape[0] == full.size:
+                qpos = np.asarray(f["infos/qpos"][()], np.float32)[calib_rows]
+                qvel = np.asarray(f["infos/qvel"][()], np.float32)[calib_rows]
+    return RunArtifacts(agent, state, data, stats_, env_name, file, qpos, qvel,
                         f"run {run_dir} ({algo}, {config['env']}, seed index {seed_index}, update {step})")
 
 
@@ -620,21 +636,14 @@ def policy_coverage(run: RunArtifacts, backend: str = "gym", num_episodes: int =
 
 
 def dataset_starts(run: RunArtifacts, num: int, seed: int):
-    """qpos/qvel of `num` random calibration-split rows (tiny runs carry them; for project datasets
-    they are read from the hdf5 file's infos/qpos, infos/qvel)."""
+    """qpos/qvel of `num` random calibration-split rows (tiny runs carry them; `load_run` reads them
+    from the dataset file's infos/qpos, infos/qvel)."""
+    if run.calib_qpos is None:
+        raise ValueError("--starts dataset needs qpos/qvel of the calibration split: a D4RL-layout hdf5 file "
+                         "with infos/qpos and infos/qvel whose rows all load (next_observations present)")
     rng = np.random.default_rng(seed)
-    if run.calib_qpos is not None:
-        rows = rng.choice(run.calib_qpos.shape[0], size=num, replace=run.calib_qpos.shape[0] < num)
-        return run.calib_qpos[rows], run.calib_qvel[rows]
-    if run.dataset_file is None:
-        raise ValueError("--starts dataset needs a D4RL-layout hdf5 file with infos/qpos and infos/qvel")
-    import h5py
-    with h5py.File(run.dataset_file, "r") as f:
-        if "infos/qpos" not in f or "next_observations" not in f:
-            raise ValueError(f"{run.dataset_file}: no infos/qpos (or no next_observations, so rows do not align)")
-        n = f["infos/qpos"].shape[0]
-        rows = np.sort(rng.choice(n, size=num, replace=False))
-        return np.asarray(f["infos/qpos"][rows], np.float32), np.asarray(f["infos/qvel"][rows], np.float32)
+    rows = rng.choice(run.calib_qpos.shape[0], size=num, replace=run.calib_qpos.shape[0] < num)
+    return run.calib_qpos[rows], run.calib_qvel[rows]
 
 
 # --- output ------------------------------------------------------------------------------------------
@@ -749,7 +758,7 @@ def section_theorem1(rows, label):
             f"points, alpha = {r['alpha']}; tolerance = {r['z']:g} Monte Carlo SE, SE = sqrt(Var[BetaBinomial(m, k, n+1-k)/m] / R); "
             f"Goodness of fit: KS "
             f"(of the randomised probability integral transform, exact for the discrete law) and chi-square against BetaBinomial(m, {r['k']}, {r['n'] + 1 - r['k']}). "
-            + ("with a known score law also KS of the exact conditional coverage F(threshold) of fresh "
+            + ("With a known score law also KS of the exact conditional coverage F(threshold) of fresh "
                "calibration draws against Beta(k, n+1-k): p = "
                + ", ".join(f"{x.get('ks_beta_p', float('nan')):.3g}" for x in rows) + " (same row order). "
                if "ks_beta_p" in r else "") + "The wrong quantiles must fail.\n\n")
@@ -763,18 +772,21 @@ def section_theorem2(tables, label, alpha):
         bound = ("exact Mondrian bounds [1-alpha, 1-alpha + E 1/(n_j+1)]" if r["method"] == "mondrian" else
                  "1-alpha +- J/((n+1) P(G_j)) (Gibbs-Cherian-Candes dimension bound, applied two-sided to the "
                  "un-augmented pinball fit)")
-        text += (f"**{name}** ({r['method']}; {bound}; 'within' = the mean lies in the bounds within 4 SE and the "
-                 f"group never fell back to the marginal threshold):\n\n" + md_table(rows, T2_COLS) + "\n")
+        text += (f"**{name}** ({r['method']}; {bound}; 'within' = the mean lies in the bounds within 4 SE; splits "
+                 f"where the group had too few calibration points for a finite threshold (fallback to the marginal "
+                 f"one) are left out of its mean, their rate is shown):\n\n" + md_table(rows, T2_COLS) + "\n")
     return text
 
 
 def run_theorems(key, scores, n_calib, splits, alpha, group_sets, tag, outdir, law=None, pinball_splits=None,
-                 pinball_steps=1000, label=""):
-    """(a) and (b) on one pool of scores; group_sets: ((name, member [N, J], method), ...)."""
+                 pinball_steps=1000, label="", theorem1=True):
+    """(a) (unless theorem1=False) and (b) on one pool of scores; group_sets: ((name, member [N, J], method), ...)."""
     a_key, b_key = jax.random.split(key)
-    t1 = theorem1_experiment(a_key, scores, n_calib, splits, alpha, law)
-    write_csv(os.path.join(outdir, f"theorem1_{tag}.csv"), t1)
-    plot_theorem1(t1, os.path.join(outdir, f"theorem1_{tag}.png"), f"Theorem 1, {label}")
+    t1 = None
+    if theorem1:
+        t1 = theorem1_experiment(a_key, scores, n_calib, splits, alpha, law)
+        write_csv(os.path.join(outdir, f"theorem1_{tag}.csv"), t1)
+        plot_theorem1(t1, os.path.join(outdir, f"theorem1_{tag}.png"), f"Theorem 1, {label}")
     tables = []
     for name, member, method in group_sets:
         r = splits if method == "mondrian" else (pinball_splits or min(splits, 200))
@@ -796,6 +808,7 @@ def build_parser():
     src.add_argument("--run-dir", help="a run directory of experiments.train (uses its last checkpoint)")
     src.add_argument("--tiny", action="store_true", help="train a tiny agent on random-action hopper data (CPU)")
     p.add_argument("--seed-index", type=int, default=0, help="which seed of the run")
+    p.add_argument("--env-name", default=None, help="(c) environment when the run's dataset is a file path")
     p.add_argument("--alpha", type=float, default=0.1)
     p.add_argument("--splits", type=int, default=2000, help="random calibration/test splits R")
     p.add_argument("--pinball-splits", type=int, default=200, help="R for the (slower) pinball fits")
@@ -839,14 +852,14 @@ def main(argv=None):
         s_ov, m_ov = synthetic_overlapping(ov_key, 2 * args.synthetic_pool)
         _, tab_het = run_theorems(run_key, s_het, int(2 * args.synthetic_pool * args.calib_fraction), args.splits, args.alpha,
                                   (("two groups, sigma 1 / 3", m_het, "mondrian"),), tag + "_het", outdir,
-                                  label="heteroscedastic, disjoint groups")
+                                  label="heteroscedastic, disjoint groups", theorem1=False)
         _, tab_ov = run_theorems(run_key, s_ov, int(2 * args.synthetic_pool * args.calib_fraction), args.splits, args.alpha,
                                  (("halves of x1, x2", m_ov, "pinball"),), tag + "_overlap", outdir,
                                  pinball_splits=args.pinball_splits, pinball_steps=args.pinball_steps,
-                                 label="heteroscedastic, overlapping groups")
+                                 label="heteroscedastic, overlapping groups", theorem1=False)
         md.append(section_theorem2(tab_het + tab_ov, "synthetic heteroscedastic scores", args.alpha))
     else:
-        run = tiny_run(args.tiny_steps, args.seed) if args.tiny else load_run(args.run_dir, args.seed_index)
+        run = tiny_run(args.tiny_steps, args.seed) if args.tiny else load_run(args.run_dir, args.seed_index, args.env_name)
         md.append(f"Agent: {run.description}. Scores: |Q1(s,a) - (r + gamma (1-d) V_target(s'))| of the frozen final critic "
                   f"on the held-out calibration split, split at random (rows) into calibration and test parts.\n")
         scores = heldout_scores(run.agent, run.state, run.data.calib)

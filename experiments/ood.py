@@ -25,7 +25,6 @@ Outputs: results/ood/<tag>/ood_samples.csv, ood_bins.csv, ood_ratio.png, results
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time

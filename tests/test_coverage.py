@@ -1,7 +1,6 @@
 """Statistical coverage tests (Theorems 1 and 2) on synthetic exchangeable scores, and the pieces of
 experiments/coverage.py and experiments/ood.py that do not need a trained agent."""
 import math
-import os
 
 import jax
 import jax.numpy as jnp

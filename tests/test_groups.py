@@ -304,14 +304,14 @@ def test_registry_config_validation_and_data_fitted_groups():
         make_agent("csac-group", 17, 6)  # auto -> k-means -> needs data
     with pytest.raises(ValueError, match="threshold_method"):
         csac_group.CSACGroupConfig(threshold_method="exact").validate()
-    rng = np.random.default_rng(0)
     train = _batch(jax.random.PRNGKey(3), n=300, obs_dim=17, act_dim=6)
     agent = csac_group.make(csac_group.CSACGroupConfig(hidden=(16, 16)), 17, 6, train_data=train)
-    state = agent.init(jax.random.PRNGKey(0))
+    state = jax.eval_shape(agent.init, jax.random.PRNGKey(0))  # structure and shapes only: no compile
     assert isinstance(state.groups, grp.CentroidGroups) and state.lambdas.shape == (8,)
+    assert state.groups.centroids.shape == (8, 23)
     template = csac_group.make(csac_group.CSACGroupConfig(hidden=(16, 16)), 17, 6, allow_unfitted=True)
-    assert jax.tree.map(jnp.shape, template.init(jax.random.PRNGKey(0))) == jax.tree.map(jnp.shape, state)
-    del rng
+    shapes = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
+    assert shapes(jax.eval_shape(template.init, jax.random.PRNGKey(0))) == shapes(state)
 
 
 def test_trainer_smoke_vmapped_seeds():
