@@ -46,6 +46,15 @@ def rollout_kind(env: str, kind: str, transitions: int, num_envs: int, seed: int
     return arrays, recipe
 
 
+def read_arrays(path) -> dict:
+    """The arrays of a D4RL-layout file in the generator's naming (qpos/qvel at top level)."""
+    import h5py
+    with h5py.File(path, "r") as f:
+        out = {k: f[k][()] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+        out["qpos"], out["qvel"] = f["infos/qpos"][()], f["infos/qvel"][()]
+    return out
+
+
 def make_named(name: str, path=None, transitions: int = 1_000_000, num_envs: int = None, seed: int = 0,
                backend: str = "auto") -> dict:
     """Write dataset `name` (e.g. hopper-medium) into the cache; return its card."""
@@ -57,9 +66,16 @@ def make_named(name: str, path=None, transitions: int = 1_000_000, num_envs: int
     if kind in ROLLOUT_KINDS:
         arrays, recipe = rollout_kind(env, kind, transitions, num_envs, seed, backend)
     elif kind == "medium-expert":
-        parts = [rollout_kind(env, k, transitions, num_envs, seed + i, backend) for i, k in enumerate(("medium", "expert"))]
-        arrays = generate.concat_arrays(parts[0][0], parts[1][0])
-        recipe = {"recipe": "medium + expert, concatenated", "parts": [p[1] for p in parts]}
+        # D4RL's recipe: the medium and expert datasets, concatenated (made first if missing).
+        parts = []
+        for part in ("medium", "expert"):
+            part_path = dataset_path(f"{env}-{part}")
+            if not part_path.exists():
+                make_named(f"{env}-{part}", transitions=transitions, num_envs=num_envs, seed=seed, backend=backend)
+            parts.append(read_arrays(part_path))
+        arrays = generate.concat_arrays(*parts)
+        recipe = {"recipe": "medium + expert, concatenated",
+                  "parts": [generate.read_card(f"{env}-{p}") for p in ("medium", "expert")]}
     else:
         raise FileNotFoundError(f"{name}: medium-replay is the behavior run's own replay buffer; make it with "
                                 f"`python -m experiments.make_dataset --train-behavior {env}` (GPU)")
@@ -67,45 +83,59 @@ def make_named(name: str, path=None, transitions: int = 1_000_000, num_envs: int
 
 
 def train_behavior(args) -> None:
-    """Train, pick levels, commit policies + a learning curve, write all five datasets."""
+    """Train, pick levels, commit policies + a learning curve, write all five datasets.
+
+    Snapshots are written to $CAC_DATA/behavior/<env>/ as they are made; the chosen levels are
+    committed under datasets/policies/ before anything slower (reference returns) runs.
+    """
     cfg = generate.BehaviorConfig(env=args.train_behavior, num_envs=args.num_envs, env_steps=args.env_steps,
                                   updates_per_step=args.updates_per_step, snapshot_every=args.snapshot_every,
                                   start_steps=args.start_steps, seed=args.seed,
-                                  max_seconds=args.max_seconds).validate()
-    run = generate.train_behavior(cfg)
+                                  max_seconds=args.max_seconds, stop_at_return=args.stop_at_return).validate()
+    backend = resolve_backend(args.backend)
+    out_dir = os.path.join(str(dataset_path("x").parent.parent), "behavior", cfg.env)
+    trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
+    run = trainer(cfg, out_dir=out_dir)
     idx = generate.choose_levels(run)
     env = cfg.env
-    from cac_jax.evaluate import evaluate
-    policy = generate.behavior_policy_fn(env, cfg.hidden)
-    refs = {}
-    for level, i in zip(ROLLOUT_KINDS, idx):
-        res = evaluate(policy, run.snapshots[i][1], env, 100, jax.random.PRNGKey(123), backend="mjx",
-                       deterministic=False)
-        refs[level] = {"return_mean": float(res.mean_return), "return_std": float(res.std_return),
-                       "normalized": float(res.normalized_mean), "episodes": 100, "stochastic": True}
+    info_common = {"env": env, "hidden": list(cfg.hidden), "behavior_config": dataclasses.asdict(cfg),
+                   "train_seconds": round(run.seconds, 1), "train_backend": backend,
+                   "device": jax.devices()[0].device_kind}
     for level, i in zip(ROLLOUT_KINDS, idx):
         steps, params, ret = run.snapshots[i]
-        generate.save_policy(generate.policy_path(env, level), params, {
-            "env": env, "level": level, "env_steps": steps, "eval_return": ret, "hidden": list(cfg.hidden),
-            "behavior_config": dataclasses.asdict(cfg), "gpu_seconds": round(run.seconds, 1),
-            "device": jax.devices()[0].device_kind, "reference_returns": refs})
+        generate.save_policy(generate.policy_path(env, level), params,
+                             {**info_common, "level": level, "env_steps": steps, "eval_return": ret})
     os.makedirs(generate.POLICIES_DIR, exist_ok=True)
     with open(os.path.join(generate.POLICIES_DIR, f"{env}-learning-curve.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["env_steps", "eval_return_deterministic"])
         for steps, _, ret in run.snapshots:
             w.writerow([steps, "" if ret is None else f"{ret:.2f}"])
-    print(json.dumps({"env": env, "seconds": round(run.seconds, 1), "levels": dict(zip(ROLLOUT_KINDS, idx)),
-                      "references": refs}, indent=1))
+    print(f"{env}: levels (snapshot index) {dict(zip(ROLLOUT_KINDS, idx))}, trained {run.seconds:.0f}s on {backend}")
+    from cac_jax.evaluate import evaluate
+    policy = generate.behavior_policy_fn(env, cfg.hidden)
+    episodes = 100 if backend == "mjx" else args.reference_episodes
+    refs = {}
+    for level, i in zip(ROLLOUT_KINDS, idx):
+        res = evaluate(policy, run.snapshots[i][1], env, episodes, jax.random.PRNGKey(123), backend=backend,
+                       deterministic=False)
+        refs[level] = {"return_mean": float(res.mean_return), "return_std": float(res.std_return),
+                       "normalized": float(res.normalized_mean), "episodes": episodes, "stochastic": True}
+        print(f"  {level}: stochastic return {res.mean_return:.1f} (normalized {res.normalized_mean:.1f})")
+    for level, i in zip(ROLLOUT_KINDS, idx):
+        steps, params, ret = run.snapshots[i]
+        generate.save_policy(generate.policy_path(env, level), params,
+                             {**info_common, "level": level, "env_steps": steps, "eval_return": ret,
+                              "reference_returns": refs})
     if args.write_datasets:
         medium_steps = run.snapshots[idx[1]][0]
         replay = generate.replay_until(run.buffer, medium_steps, cfg.num_envs)
         card = generate.write_dataset(f"{env}-medium-replay", replay, {
             "recipe": "every transition of the behavior run until the medium snapshot", "seed": cfg.seed,
-            "behavior_config": dataclasses.asdict(cfg), "until_env_steps": medium_steps})
+            "behavior_config": dataclasses.asdict(cfg), "until_env_steps": medium_steps, "backend": backend})
         print(f"{env}-medium-replay: {card['transitions']} transitions, normalized {card['normalized_mean']:.1f}")
         for kind in ("random", "medium", "expert", "medium-expert"):
-            card = make_named(f"{env}-{kind}", transitions=args.transitions, backend="mjx")
+            card = make_named(f"{env}-{kind}", transitions=args.transitions, backend=backend)
             print(f"{env}-{kind}: {card['transitions']} transitions, {card['episodes']} episodes, "
                   f"normalized {card['normalized_mean']:.1f}")
 
@@ -120,10 +150,13 @@ def main(argv=None):
     p.add_argument("--snapshot-every", type=int, default=20_000)
     p.add_argument("--start-steps", type=int, default=20_000)
     p.add_argument("--max-seconds", type=float, default=None, help="stop behavior training after this long")
+    p.add_argument("--stop-at-return", type=float, default=None, help="stop once a snapshot evaluates this high")
+    p.add_argument("--reference-episodes", type=int, default=20, help="episodes per reference return (gym)")
     p.add_argument("--write-datasets", action="store_true", help="with --train-behavior: write all five datasets")
     p.add_argument("--transitions", type=int, default=1_000_000)
     p.add_argument("--streams", type=int, default=None, help="parallel rollout streams (default 1000 mjx / 10 gym)")
-    p.add_argument("--backend", default="auto", choices=("auto", "mjx", "gym"))
+    p.add_argument("--backend", default="auto", choices=("auto", "mjx", "gym"),
+                   help="mjx (GPU) or gym (C MuJoCo, CPU) for behavior training and rollouts")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--force", action="store_true", help="overwrite an existing dataset")
     args = p.parse_args(argv)

@@ -54,6 +54,7 @@ class BehaviorConfig:
     seed: int = 0
     hidden: tuple = (256, 256)
     max_seconds: Optional[float] = None  # stop early (at a snapshot) once training took this long
+    stop_at_return: Optional[float] = None  # stop at the first snapshot whose evaluated return reaches this
 
     def validate(self):
         for name in ("num_envs", "env_steps", "updates_per_step", "batch_size", "snapshot_every"):
@@ -139,7 +140,7 @@ class BehaviorRun(NamedTuple):
     seconds: float
 
 
-def train_behavior(cfg: BehaviorConfig, progress: bool = True) -> BehaviorRun:
+def train_behavior(cfg: BehaviorConfig, out_dir: Optional[str] = None, progress: bool = True) -> BehaviorRun:
     """Online SAC in the MJX env; see the module docstring. Returns snapshots and the full buffer."""
     from tqdm.auto import tqdm
 
@@ -201,11 +202,11 @@ def train_behavior(cfg: BehaviorConfig, progress: bool = True) -> BehaviorRun:
         params = carry[0].actor.params
         result = evaluate(agent.policy, params, cfg.env, cfg.eval_episodes, eval_key, backend="mjx")
         snapshots.append((steps_done, jax.device_get(params), float(result.mean_return)))
+        save_snapshot(out_dir, steps_done, snapshots[-1][1], float(result.mean_return))
         bar.update(cfg.snapshot_every)
         bar.set_postfix(ret=f"{result.mean_return:.0f}",
                         q=f"{float(np.mean(metrics['q_mean'])):.0f}" if metrics else "-")
-        if cfg.max_seconds is not None and time.time() - start > cfg.max_seconds:
-            print(f"stopping at {steps_done} env steps: --max-seconds {cfg.max_seconds} reached")
+        if _should_stop(cfg, start, steps_done, float(result.mean_return)):
             break
     bar.close()
     filled = len(snapshots) - 1  # chunks actually run
@@ -396,7 +397,142 @@ def write_dataset(name: str, arrays: dict, recipe: dict, path: Optional[str] = N
     return card
 
 
+def read_card(name: str) -> dict:
+    with open(os.path.join(CARDS_DIR, f"{name}.json")) as f:
+        return json.load(f)
+
+
 def concat_arrays(*parts: dict) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
+
+
+
+# --- behavior training on the CPU (Gymnasium, C MuJoCo) ------------------------------------------
+
+
+def _should_stop(cfg: BehaviorConfig, start: float, steps_done: int, eval_return: float) -> bool:
+    if cfg.max_seconds is not None and time.time() - start > cfg.max_seconds:
+        print(f"stopping at {steps_done} env steps: max_seconds {cfg.max_seconds} reached")
+        return True
+    if cfg.stop_at_return is not None and eval_return >= cfg.stop_at_return:
+        print(f"stopping at {steps_done} env steps: evaluated return {eval_return:.0f} >= {cfg.stop_at_return}")
+        return True
+    return False
+
+
+def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return) -> None:
+    """Persist a snapshot as soon as it exists, so a killed run loses nothing it evaluated."""
+    if out_dir is None:
+        return
+    os.makedirs(out_dir, exist_ok=True)
+    blob = flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
+    tmp = os.path.join(out_dir, f".snapshot_{steps:08d}.tmp")
+    with open(tmp, "wb") as f:
+        f.write(blob)
+    os.replace(tmp, os.path.join(out_dir, f"snapshot_{steps:08d}.msgpack"))
+    with open(os.path.join(out_dir, "curve.csv"), "a") as f:
+        f.write(f"{steps},{'' if eval_return is None else f'{eval_return:.3f}'}\n")
+
+
+def partial_jit_donate(fn):
+    """jit with the first argument (the replay buffer) donated: inserts happen in place."""
+    return jax.jit(fn, donate_argnums=0)
+
+
+def train_behavior_gym(cfg: BehaviorConfig, out_dir: Optional[str] = None, progress: bool = True) -> BehaviorRun:
+    """The same online SAC recipe with Gymnasium's C MuJoCo envs (for machines without a GPU).
+
+    `num_envs` Gymnasium envs step side by side with actions from one jitted policy call; the
+    replay buffer lives on the JAX device and takes each vector step with a jitted in-place insert;
+    `updates_per_step` SAC updates per vector step run as one jitted scan. Snapshots are evaluated
+    in Gymnasium (deterministic policy) and written to `out_dir` as they are made.
+    """
+    from tqdm.auto import tqdm
+
+    from cac_jax.envs import make_env
+    from cac_jax.evaluate import evaluate
+
+    cfg.validate()
+    E = cfg.num_envs
+    envs = [make_env(cfg.env, backend="gym") for _ in range(E)]
+    obs_dim = envs[0].observation_space.shape[0]
+    act_dim = envs[0].action_space.shape[0]
+    nq, nv = envs[0].unwrapped.model.nq, envs[0].unwrapped.model.nv
+    agent_cfg = dataclasses.replace(sac.PRESETS["sac-online"], hidden=cfg.hidden)
+    agent = sac.make(agent_cfg, obs_dim, act_dim)
+    total_t = cfg.env_steps // E
+
+    key = jax.random.PRNGKey(cfg.seed)
+    init_key, run_key = jax.random.split(key)
+    agent_state = agent.init(init_key)
+    z = lambda *shape, dtype=jnp.float32: jnp.zeros((total_t, E) + shape, dtype)
+    buffer = Buffer(z(obs_dim), z(act_dim), z(), z(obs_dim), z(dtype=bool), z(dtype=bool), z(nq), z(nv))
+
+    act = jax.jit(agent.policy)
+
+    @partial_jit_donate
+    def insert(buffer, t, record):
+        return Buffer(*(b.at[t].set(r) for b, r in zip(buffer, record)))
+
+    @jax.jit
+    def learn(agent_state, buffer, filled, key):
+        def one(state, k):
+            batch_key, step_key = jax.random.split(k)
+            return agent.update(state, _sample_from_buffer(buffer, filled, batch_key, cfg.batch_size), step_key)
+        state, metrics = jax.lax.scan(one, agent_state, jax.random.split(key, cfg.updates_per_step))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    obs = np.stack([e.reset(seed=cfg.seed * 100_003 + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    ep_step = np.zeros(E, np.int64)
+    rng = np.random.default_rng(cfg.seed)
+    snapshots = [(0, jax.device_get(agent_state.actor.params), None)]
+    save_snapshot(out_dir, 0, snapshots[0][1], None)
+    eval_key = jax.random.PRNGKey(cfg.seed + 1)
+    start = time.time()
+    bar = tqdm(total=cfg.env_steps, unit="env-step", unit_scale=True, desc=f"SAC {cfg.env} (gym)", disable=not progress)
+    metrics = {}
+    for t in range(total_t):
+        step_key, learn_key = jax.random.split(jax.random.fold_in(run_key, t))
+        if t * E < cfg.start_steps:
+            actions = rng.uniform(-1.0, 1.0, size=(E, act_dim)).astype(np.float32)
+        else:
+            actions = np.asarray(act(agent_state.actor.params, jnp.asarray(obs), step_key))
+        qpos = np.stack([e.unwrapped.data.qpos.copy() for e in envs]).astype(np.float32)
+        qvel = np.stack([e.unwrapped.data.qvel.copy() for e in envs]).astype(np.float32)
+        next_obs = np.empty_like(obs)
+        rewards = np.empty(E, np.float32)
+        terminals = np.zeros(E, bool)
+        timeouts = np.zeros(E, bool)
+        for i, e in enumerate(envs):
+            o2, r, term, trunc, _ = e.step(actions[i])
+            ep_step[i] += 1
+            next_obs[i], rewards[i], terminals[i] = o2, r, term
+            timeouts[i] = (ep_step[i] >= MAX_EPISODE_STEPS or trunc) and not term
+        record = (obs, actions, rewards, next_obs, terminals, timeouts, qpos, qvel)
+        buffer = insert(buffer, jnp.int32(t), tuple(jnp.asarray(x) for x in record))
+        for i, e in enumerate(envs):
+            if terminals[i] or timeouts[i]:
+                next_obs[i] = e.reset()[0]
+                ep_step[i] = 0
+        obs = next_obs
+        if (t + 1) * E > cfg.start_steps:
+            agent_state, metrics = learn(agent_state, buffer, jnp.int32(t + 1), learn_key)
+        bar.update(E)
+        steps_done = (t + 1) * E
+        if steps_done % cfg.snapshot_every == 0:
+            params = jax.device_get(agent_state.actor.params)
+            result = evaluate(agent.policy, params, cfg.env, cfg.eval_episodes, eval_key, backend="gym")
+            snapshots.append((steps_done, params, float(result.mean_return)))
+            save_snapshot(out_dir, steps_done, params, float(result.mean_return))
+            bar.set_postfix(ret=f"{result.mean_return:.0f}",
+                            q=f"{float(metrics['q_mean']):.0f}" if metrics else "-")
+            if _should_stop(cfg, start, steps_done, float(result.mean_return)):
+                break
+    bar.close()
+    for e in envs:
+        e.close()
+    filled = (len(snapshots) - 1) * (cfg.snapshot_every // E)
+    host = jax.device_get(jax.tree.map(lambda x: x[:filled], buffer))
+    return BehaviorRun(snapshots, Buffer(*(np.asarray(x) for x in host)), cfg, time.time() - start)
 
