@@ -5,6 +5,7 @@ from typing import Callable, NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from cac_jax.types import Dataset, Transition
@@ -86,3 +87,26 @@ def sample_batch(dataset: Dataset, key, batch_size: int) -> Transition:
 
 def mean_std_stats(prefix: str, x) -> dict:
     return {f"{prefix}_mean": jnp.mean(x), f"{prefix}_std": jnp.std(x)}
+
+
+# --- reward scaling (IQL's locomotion recipe; CORL's `normalize_reward`) ----------------------
+
+
+def return_range_reward_scale(dataset: Dataset, max_episode_steps: int = 1000) -> float:
+    """max_episode_steps / (max episode return - min episode return) over `dataset`'s episodes.
+
+    IQL (Kostrikov et al.) and CORL's `normalize_reward` multiply every locomotion reward by this
+    factor, so that episode returns span a range of `max_episode_steps`; IQL's temperature beta = 3
+    is tuned for rewards on that scale. Host-side numpy (call it on the training split in the driver,
+    before compiling, and scale both splits' rewards by it); episodes are grouped by `episode_ids`.
+    Raises ValueError when all episodes have the same return (the scale would be infinite).
+    """
+    ids = np.asarray(dataset.episode_ids)
+    rewards = np.asarray(dataset.rewards, np.float64)
+    _, episode_index = np.unique(ids, return_inverse=True)
+    returns = np.bincount(episode_index.ravel(), weights=rewards)
+    spread = float(returns.max() - returns.min())
+    if not spread > 0.0:
+        raise ValueError("dataset: every episode has the same return; the return-range reward scale "
+                         "is undefined (set normalize_rewards=False)")
+    return float(max_episode_steps) / spread
