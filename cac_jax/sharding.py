@@ -210,7 +210,8 @@ class Sweep:
 
         A run axis of `num_runs` rows cannot be split evenly over the mesh, so the cut arrays come
         back replicated (each device holds every run: an all-gather of the results, small next to
-        the training). Use `compiled` and cut on the host to keep them sharded.
+        the training; in a multi-host run this also makes them readable on every host). To keep
+        them sharded, call `compiled` on `place`d inputs and ignore the rows from `num_runs` on.
         """
         if self.num_padded == self.num_runs:
             return outputs
