@@ -4,6 +4,7 @@ throughput, and what compiling the whole run into one `lax.scan` buys over a Pyt
     python -m experiments.bench                  # full (GPU): seeds 1,8,32,128, 1M-row dataset
     python -m experiments.bench --quick          # small and fast (CPU, smoke runs)
     python -m experiments.bench --out results/bench.json --md results/bench.md
+    python -m experiments.bench --render a.json,b.json --out all.json --md all.md   # merge split runs
 
 What is measured (every timing: warm-up call excluded, `jax.block_until_ready`, median of
 `--repeats` calls):
@@ -396,6 +397,34 @@ def tables(results) -> str:
     return "\n".join(lines) + "\n"
 
 
+def merge_results(paths) -> dict:
+    """One result dict from several bench JSONs (runs split to fit a time limit): per-algorithm
+    sections are united (a later file wins for the same entry), seeds and notes are united, and
+    the targets are recomputed. Files from different device kinds get a note saying so."""
+    runs = []
+    for path in paths:
+        with open(path) as f:
+            runs.append(json.load(f))
+    merged = json.loads(json.dumps(runs[0]))
+    merged["merged_from"] = list(paths)
+    for other in runs[1:]:
+        for section in ("train", "compile", "python_loop", "eval"):
+            for name, value in other.get(section, {}).items():
+                if section == "train":
+                    merged[section].setdefault(name, {}).update(value)
+                else:
+                    merged[section][name] = value
+        if other.get("env_steps"):
+            merged["env_steps"] = other["env_steps"]
+        merged["settings"]["seeds"] = sorted(set(merged["settings"]["seeds"]) | set(other["settings"]["seeds"]))
+        merged["notes"] += [n for n in other.get("notes", []) if n not in merged["notes"]]
+        if other["device"]["device_kind"] != merged["device"]["device_kind"]:
+            merged["notes"].append(f"merged runs from different devices: {merged['device']['device_kind']} and "
+                                   f"{other['device']['device_kind']}")
+    merged["targets"] = check_targets(merged)
+    return merged
+
+
 # --- driver ----------------------------------------------------------------------------------
 
 
@@ -422,13 +451,15 @@ def parse_args(argv=None):
                         "calls whose warm-up exceeded it once (default none; quick 15)")
     p.add_argument("--budget-s", type=float, default=None,
                    help="stop starting new measurements after this many seconds (the rest is marked skipped)")
-    p.add_argument("--out", default="results/bench.json", help="JSON output path")
+    p.add_argument("--out", default=None, help="JSON output path (default results/bench.json)")
     p.add_argument("--md", default=None, help="also write the Markdown tables here")
-    p.add_argument("--render", default=None, metavar="JSON",
-                   help="measure nothing: print (and with --md write) the tables of an earlier bench JSON")
+    p.add_argument("--render", default=None, metavar="JSON[,JSON...]",
+                   help="measure nothing: merge earlier bench JSONs (split runs on one device kind), print the "
+                        "tables, write them to --md and the merged JSON to --out when given")
     args = p.parse_args(argv)
     if args.render:
         return args
+    args.out = args.out or "results/bench.json"
     on_cpu = jax.default_backend() == "cpu"
     quick = args.quick
 
@@ -457,13 +488,15 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     if args.render:
-        with open(args.render) as f:
-            text = tables(json.load(f))
+        merged = merge_results(args.render.split(","))
+        text = tables(merged)
         print(text)
-        if args.md:
-            with open(args.md, "w") as f:
-                f.write(text)
-        return None
+        for path, content in ((args.md, text), (args.out, json.dumps(merged, indent=1))):
+            if path:
+                os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+                with open(path, "w") as f:
+                    f.write(content)
+        return merged
     clock = Clock(args.budget_s)
     names = available() if args.algos is None else args.algos.split(",")
     names = sorted(names, key=lambda n: (PRIORITY.index(n) if n in PRIORITY else len(PRIORITY), n))
