@@ -198,6 +198,11 @@ def test_cql_gradient_isolation_and_penalty_effect():
     assert_tree_close(new.critic_target, jax.tree.map(lambda t, o: (1 - cfg.tau) * t + cfg.tau * o,
                                                       state.critic_target, new.critic.params))
     assert tree_equal(new.alpha_prime, state.alpha_prime)  # fixed weight: alpha' is never trained
+    # Lagrange: the same update also steps log alpha' with the gap the critic step measured
+    lag_cfg = dataclasses.replace(cfg, cql_lagrange=True, cql_target_action_gap=-100.0)
+    lag_new, m = cql.make_update(lag_cfg, nets)(state, b, key)
+    assert float(lag_new.alpha_prime.params["log_alpha_prime"]) == pytest.approx(1.0 + lag_cfg.critic_lr, abs=1e-6)
+    assert float(m["cql_weight"]) == pytest.approx(5.0 * math.e, rel=1e-5)  # the critic used alpha' before the step
 
 
 def test_cql_lagrange_alpha_prime_moves_against_the_threshold_and_is_projected():

@@ -109,8 +109,10 @@ class CQLConfig(sac.SACConfig):
 
 
 PRESETS = {
-    # The paper's Table 4 (CSAC's) hyperparameters + the CQL term at the reference default weight.
-    "cql-untuned": CQLConfig(cql_weight=5.0),
+    # The offline SAC column's recipe (the paper's Table 4, CSAC's hyperparameters) + the CQL term at the
+    # reference default weight; built from sac.PRESETS["sac"] so the two columns cannot drift apart.
+    "cql-untuned": CQLConfig(**{f.name: getattr(sac.PRESETS["sac"], f.name)
+                                for f in dataclasses.fields(sac.SACConfig)}, cql_weight=5.0),
     # DESIGN.md's tuned CORL configuration (see the module docstring for each field).
     "cql-tuned": CQLConfig(cql_weight=10.0, cql_num_actions=10, cql_lagrange=False, actor_lr=3e-5,
                            critic_lr=3e-4, entropy_lr=3e-5, hidden=(256, 256, 256),
