@@ -1,7 +1,8 @@
 """Baselines (SAC, CQL, IQL, TD3+BC): golden losses, gradient isolation, vmap == solo, a known-answer bandit.
 
-Unit tests run the update functions eagerly on tiny inputs (no compile); the end-to-end tests compile
-one `cac_jax.train` run per algorithm and share it (lru_cache) between the bandit and vmap tests.
+Unit tests run the update functions eagerly on tiny inputs (no whole-update compile); the bandit tests
+compile one jit(vmap(train)) program per algorithm (4 seeds, cached), the vmap test one short run.
+Measured: ~2 min of CPU time (user) for the file; 4 min wall on 2 cores shared with other jobs.
 """
 import dataclasses
 import functools
