@@ -534,6 +534,17 @@ def findings(rows, task):
     return out
 
 
+def per_seed(rows, task):
+    key = "success" if task == "double_integrator" else "return"
+    out = []
+    for agent, rule in VARIANTS:
+        sel = sorted((r for r in rows if r["agent"] == agent and r["rule"] == rule), key=lambda r: r["seed"])
+        if sel:
+            out.append(f"- {agent} / {rule}: {key} [" + ", ".join(f"{r[key]:.3g}" for r in sel)
+                       + "], switches [" + ", ".join(f"{r['switches']:.3g}" for r in sel) + "]")
+    return out
+
+
 def write_markdown(path: Path, out_dir: Path, smoke: bool = False):
     out_name = out_dir.name
     results = [json.loads((out_dir / f"{t}_summary.json").read_text())
@@ -567,6 +578,8 @@ def write_markdown(path: Path, out_dir: Path, smoke: bool = False):
             lines.append(f"- final Mondrian thresholds ({p}, per group, mean over seeds): "
                          f"{np.round(np.asarray(thr, float).mean(0), 4).tolist()}")
         lines += ["", "Against dqn-bangbang / greedy:", ""] + findings(res["rows"], task)
+        lines += ["", "Per seed (seed 0, 1, ...): " + ("success" if task == "double_integrator" else "return")
+                  + " and switches per episode:", ""] + per_seed(res["rows"], task)
         lines += ["", f"Files: `{out_name}/{task}_runs.csv` (per seed), `{out_name}/{task}_training.csv` "
                       f"(training curves), `{out_name}/{task}_*.png`.", ""]
     path.write_text("\n".join(lines))
@@ -586,6 +599,7 @@ def build_parser():
     p.add_argument("--dataset", default=None, help="hopper/halfcheetah: project dataset name (default <env>-medium)")
     p.add_argument("--backend", default="auto", help="cac_jax.evaluate backend for hopper/halfcheetah")
     p.add_argument("--smoke", action="store_true", help="hopper/halfcheetah: tiny random-corner dataset, 200 updates")
+    p.add_argument("--markdown-only", action="store_true", help="only rebuild the .md from the saved summaries")
     p.add_argument("--out", default="results", help="results root: writes <out>/bangbang/ and <out>/bangbang.md")
     return p
 
@@ -596,6 +610,11 @@ def main(argv=None):
     out_root = Path(args.out)
     out_dir = out_root / ("bangbang_smoke" if args.smoke else "bangbang")
     out_dir.mkdir(parents=True, exist_ok=True)
+    md = out_root / ("bangbang.md" if not args.smoke else "bangbang_smoke.md")
+    if args.markdown_only:
+        write_markdown(md, out_dir, args.smoke)
+        print(f"rebuilt {md} from {out_dir}/*_summary.json")
+        return
     tasks = ["double_integrator", "cartpole"] if args.task == "all" else [args.task]
     for task in tasks:
         start = time.perf_counter()
@@ -610,7 +629,6 @@ def main(argv=None):
         save_summary(out_dir, res, argparse.Namespace(**{**vars(args), "task": task}), time.perf_counter() - start)
         for agent, rule, stats in summarize_rows(res["rows"], TASK_KEYS[task]):
             print(f"  {agent:20s} {rule:20s} " + "  ".join(f"{k}={stats[k][0]:.3g}" for k in TASK_KEYS[task][:6]))
-    md = out_root / ("bangbang.md" if not args.smoke else "bangbang_smoke.md")
     write_markdown(md, out_dir, args.smoke)
     print(f"wrote {md} and {out_dir}/")
 
