@@ -5,7 +5,8 @@ The project generates its own offline dataset: a mixture of uniformly random epi
 heuristic controller, push toward the side the pole falls to, u = sign(theta + 0.5 theta_dot),
 taking a uniformly random action with probability epsilon (the mixture `epsilons`; epsilon = 1 is
 the random policy). The heuristic alone balances for the full 500 steps from the usual starts; with
-epsilon = 0.2 it averages about 370, with 0.5 about 160, random about 22.
+epsilon = 0.2 it averages about 370, with 0.5 about 160 (10 episodes each, measured); random
+episodes are short (a few tens of steps).
 """
 from __future__ import annotations
 
