@@ -11,7 +11,7 @@ SEEDS ?= 4
 STEPS ?= 100000
 ARGS ?=
 
-.PHONY: install test train dataset bench bench-quick coverage ood bangbang reproduce clean-venv
+.PHONY: install test train dataset behavior bench bench-quick coverage ood bangbang clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,21 @@ train: $(STAMP)
 
 dataset: $(STAMP)
 	$(PY) -m experiments.make_dataset $(ENV) $(ARGS)
+
+# Train behavior policies for ENV_NAME (hopper, halfcheetah, walker2d) and write all five datasets.
+# On a GPU this runs in MJX (~7 min for hopper on an H200); on a CPU in Gymnasium (about an hour).
+ENV_NAME ?= hopper
+behavior: $(STAMP)
+	$(PY) -m experiments.make_dataset --train-behavior $(ENV_NAME) --write-datasets $(ARGS)
+
+coverage: $(STAMP)
+	$(PY) -m experiments.coverage --synthetic $(ARGS)
+
+ood: $(STAMP)
+	$(PY) -m experiments.ood $(ARGS)
+
+bangbang: $(STAMP)
+	$(PY) -m experiments.bangbang $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench $(ARGS)

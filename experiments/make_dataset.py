@@ -25,6 +25,9 @@ from cac_jax.data.paths import dataset_path
 from cac_jax.data.registry import ENV_OF_DATASET, set_dataset_maker
 
 ROLLOUT_KINDS = ("random", "medium", "expert")
+# Behavior training stops at the first snapshot this good (D4RL-normalised, deterministic eval):
+# a margin above the expert levels the datasets must reach (90 hopper/walker2d, 70 halfcheetah).
+STOP_AT_NORMALIZED = {"hopper": 96.0, "walker2d": 96.0, "halfcheetah": 80.0}
 
 
 def resolve_backend(backend: str) -> str:
@@ -88,10 +91,15 @@ def train_behavior(args) -> None:
     Snapshots are written to $CAC_DATA/behavior/<env>/ as they are made; the chosen levels are
     committed under datasets/policies/ before anything slower (reference returns) runs.
     """
+    from cac_jax.envs import REF_SCORES
+    stop_at = args.stop_at_return
+    if stop_at is None and args.train_behavior in STOP_AT_NORMALIZED:
+        low, high = REF_SCORES[args.train_behavior]
+        stop_at = low + STOP_AT_NORMALIZED[args.train_behavior] / 100.0 * (high - low)
     cfg = generate.BehaviorConfig(env=args.train_behavior, num_envs=args.num_envs, env_steps=args.env_steps,
                                   updates_per_step=args.updates_per_step, snapshot_every=args.snapshot_every,
                                   start_steps=args.start_steps, seed=args.seed,
-                                  max_seconds=args.max_seconds, stop_at_return=args.stop_at_return).validate()
+                                  max_seconds=args.max_seconds, stop_at_return=stop_at).validate()
     backend = resolve_backend(args.backend)
     out_dir = os.path.join(str(dataset_path("x").parent.parent), "behavior", cfg.env)
     trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
@@ -150,7 +158,7 @@ def main(argv=None):
     p.add_argument("--snapshot-every", type=int, default=20_000)
     p.add_argument("--start-steps", type=int, default=20_000)
     p.add_argument("--max-seconds", type=float, default=None, help="stop behavior training after this long")
-    p.add_argument("--stop-at-return", type=float, default=None, help="stop once a snapshot evaluates this high")
+    p.add_argument("--stop-at-return", type=float, default=None, help="stop once a snapshot evaluates this high (default: STOP_AT_NORMALIZED)")
     p.add_argument("--reference-episodes", type=int, default=20, help="episodes per reference return (gym)")
     p.add_argument("--write-datasets", action="store_true", help="with --train-behavior: write all five datasets")
     p.add_argument("--transitions", type=int, default=1_000_000)

@@ -119,7 +119,17 @@ def prepare(args):
     stats = (normalization.fit(data.train) if getattr(algo_cfg, "normalize_states", False)
              else normalization.identity(data.train.obs_dim))
     data = normalization.normalise(data, stats)
-    agent = agents.make_agent(args.algo, data.train.obs_dim, data.train.act_dim, config=algo_cfg)
+    if getattr(algo_cfg, "normalize_rewards", False):
+        # IQL's (and CORL's hopper CQL's) reward scale: 1000 / (max - min episode return) of the train split
+        from cac_jax.agents.common import return_range_reward_scale
+        scale = return_range_reward_scale(data.train)
+        data = OfflineData(*(d._replace(rewards=(np.asarray(d.rewards) * scale).astype(np.float32)) for d in data))
+    if args.algo == "csac-group":
+        # its groups (k-means on the training split, or action orthants) are fitted before compiling
+        from cac_jax.agents import csac_group
+        agent = csac_group.make(algo_cfg, data.train.obs_dim, data.train.act_dim, train_data=data.train)
+    else:
+        agent = agents.make_agent(args.algo, data.train.obs_dim, data.train.act_dim, config=algo_cfg)
     validate_data(agent, train_cfg, data)
     return train_cfg, chunk, algo_cfg, env_name, data, stats, agent
 

@@ -214,7 +214,9 @@ def target_update(cfg: CSACConfig, state: CSACState):
 def calibration_step(cfg: CSACConfig, nets: Nets, state: CSACState, calib, key):
     """Lines 19-21: q_alpha <- conformal quantile of |Q1(s,a) - (r + gamma (1-d) V_target(s'))| on the
     held-out calibration split (all of it, or `calib_batch` sampled rows)."""
-    q1 = lambda params, obs, act: nets.critic.apply(params, obs, act)[0]
+    # Only Q1 is scored (Algorithm 1, line 20): slice the stacked critics to their first member
+    # so the calibration pass costs one network, not two.
+    q1 = lambda params, obs, act: nets.critic.apply(jax.tree.map(lambda x: x[:1], params), obs, act)[0]
     scores = conformal.calibration_scores(q1, state.critic.params, nets.value.apply, state.value_target,
                                           calib, cfg.gamma, key, cfg.calib_batch)
     q_alpha = conformal.conformal_quantile(scores, cfg.alpha)

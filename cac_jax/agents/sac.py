@@ -2,7 +2,7 @@
 
 Offline, this is the paper's "SAC" column; online (with a replay buffer) it is what
 `cac_jax.data.generate` trains behavior policies with. The critic update takes an optional
-`critic_penalty(params, state, batch, key) -> (scalar, metrics)`, which is how CQL reuses every
+`critic_penalty(params, q_data [2, B], state, batch, key) -> (scalar, metrics)`, which is how CQL reuses every
 other piece of this module unchanged.
 """
 from __future__ import annotations
