@@ -43,7 +43,7 @@ ood: $(STAMP)
 	$(PY) -m experiments.ood $(ARGS)
 
 bangbang: $(STAMP)
-	$(PY) -m experiments.bangbang $(ARGS)
+	$(PY) -m experiments.bangbang --task all $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench $(ARGS)

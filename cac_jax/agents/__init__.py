@@ -18,6 +18,9 @@ ALGORITHMS = {
     "cql-tuned": "cql",
     "iql": "iql",
     "td3bc": "td3bc",
+    # discrete corner actions {-1, 1}^d (data actions are snapped to the nearest corner)
+    "csac-bangbang": "bangbang",
+    "dqn-bangbang": "bangbang",
 }
 
 
