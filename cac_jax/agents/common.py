@@ -11,6 +11,14 @@ import optax
 from cac_jax.types import Dataset, Transition
 
 
+def check_gamma_tau(algo: str, cfg) -> None:
+    """The checks every config shares: discount in [0, 1] and Polyak coefficient in (0, 1]."""
+    if not 0.0 <= cfg.gamma <= 1.0:
+        raise ValueError(f"{algo} config field 'gamma' must lie in [0, 1], got {cfg.gamma}")
+    if not 0.0 < cfg.tau <= 1.0:
+        raise ValueError(f"{algo} config field 'tau' must lie in (0, 1], got {cfg.tau}")
+
+
 class TrainState(NamedTuple):
     """One set of parameters and the optimiser state that moves it."""
 

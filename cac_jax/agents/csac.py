@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from cac_jax import conformal, networks
-from cac_jax.agents import common, penalties
+from cac_jax.agents import common, penalties, sac
 from cac_jax.agents.common import TrainState
 from cac_jax.types import Agent, Transition
 
@@ -74,8 +74,7 @@ class CSACConfig:
             raise ValueError(f"csac config field 'alpha' must lie in (0, 1), got {self.alpha}")
         if self.alpha_q_mode not in ALPHA_Q_MODES:
             raise ValueError(f"csac config field 'alpha_q_mode' must be one of {ALPHA_Q_MODES}, got {self.alpha_q_mode!r}")
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"csac config field 'gamma' must lie in [0, 1], got {self.gamma}")
+        common.check_gamma_tau("csac", self)
         if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.alpha):
             raise ValueError(f"csac config field 'calib_batch'={self.calib_batch} is too small for a finite "
                              f"conformal quantile at alpha={self.alpha} (needs >= {conformal.min_calibration_size(self.alpha)})")
@@ -153,23 +152,9 @@ def critic_update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transiti
 
 
 def actor_update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key):
-    """Lines 10-12: minimise E[eta log pi(a|s) - min(Q1, Q2)(s, a)], a ~ pi reparameterised;
-    then the temperature step when autotuned."""
-    opts = _optimisers(cfg)
-    eta = common.entropy_coef(state.entropy.params)
-
-    def loss_fn(params):
-        mean, log_std = nets.actor.apply(params, batch.observations)
-        action, log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
-        q = nets.critic.apply(state.critic.params, batch.observations, action)
-        return jnp.mean(eta * log_prob - jnp.min(q, axis=0)), log_prob
-
-    actor, loss, log_prob = common.gradient_step(opts["actor"], state.actor, loss_fn)
-    target_entropy = -float(batch.actions.shape[-1]) if cfg.target_entropy is None else cfg.target_entropy
-    entropy, ent_loss = common.update_entropy(opts["entropy"], state.entropy, log_prob, target_entropy,
-                                              cfg.autotune_entropy)
-    return state._replace(actor=actor, entropy=entropy), {
-        "actor_loss": loss, "entropy": -jnp.mean(log_prob), "entropy_loss": ent_loss, "eta": eta}
+    """Lines 10-12: minimise E[eta log pi(a|s) - min(Q1, Q2)(s, a)], a ~ pi reparameterised; then the
+    temperature step when autotuned. Exactly SAC's actor step (the state and config share the fields)."""
+    return sac.actor_update(cfg, nets, state, batch, key)
 
 
 def _normalised_width(cfg: CSACConfig, q_alpha, targets):

@@ -65,10 +65,7 @@ class IQLConfig:
     normalize_rewards: bool = True
 
     def validate(self):
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"iql config field 'gamma' must lie in [0, 1], got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"iql config field 'tau' must lie in (0, 1], got {self.tau}")
+        common.check_gamma_tau("iql", self)
         if not 0.0 < self.expectile < 1.0:
             raise ValueError(f"iql config field 'expectile' must lie in (0, 1), got {self.expectile}")
         if self.beta < 0.0:

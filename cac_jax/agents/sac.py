@@ -41,10 +41,7 @@ class SACConfig:
     normalize_states: bool = False
 
     def validate(self):
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"sac config field 'gamma' must lie in [0, 1], got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"sac config field 'tau' must lie in (0, 1], got {self.tau}")
+        common.check_gamma_tau("sac", self)
         return self
 
 

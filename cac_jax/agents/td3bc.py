@@ -54,10 +54,7 @@ class TD3BCConfig:
     normalize_rewards: bool = False
 
     def validate(self):
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"td3bc config field 'gamma' must lie in [0, 1], got {self.gamma}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"td3bc config field 'tau' must lie in (0, 1], got {self.tau}")
+        common.check_gamma_tau("td3bc", self)
         if not (isinstance(self.policy_freq, int) and self.policy_freq >= 1):
             raise ValueError(f"td3bc config field 'policy_freq' must be an integer >= 1, got {self.policy_freq!r}")
         if self.bc_alpha < 0.0:
