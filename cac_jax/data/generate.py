@@ -265,8 +265,8 @@ def load_policy(env: str, level: str):
     """(actor params, sha256, info) of a committed behavior policy."""
     path = policy_path(env, level)
     if not os.path.exists(path):
-        raise FileNotFoundError(f"no behavior policy {path}; train one on a GPU with "
-                                f"`python -m experiments.make_dataset --train-behavior {env}`")
+        raise FileNotFoundError(f"no behavior policy {path}; train the {env} behavior policies first with "
+                                f"`make behavior ENV_NAME={env}` (MJX on a GPU, Gymnasium on a CPU)")
     with open(path, "rb") as f:
         blob = f.read()
     with open(path.replace(".msgpack", ".json")) as f:
