@@ -32,8 +32,8 @@ from mujoco import mjx
 
 # Solver caps used when the caller does not choose: see `cac_jax.envs` for the measurements
 # behind them (parity with Gymnasium still passes, 3-4x faster than MuJoCo's 100/50 under vmap).
-DEFAULT_SOLVER_ITERATIONS = 4
-DEFAULT_LS_ITERATIONS = 4
+DEFAULT_SOLVER_ITERATIONS = 8
+DEFAULT_LS_ITERATIONS = 8
 
 
 def gymnasium_asset_path(xml_file: str) -> str:
@@ -50,6 +50,11 @@ def gymnasium_asset_path(xml_file: str) -> str:
     if not os.path.exists(path):
         raise ValueError(f"MuJoCo XML {xml_file!r} not found (looked for {path})")
     return path
+
+
+def inside(x, low, high):
+    """Gymnasium's open-interval health test `low < x < high` (elementwise)."""
+    return jnp.logical_and(low < x, x < high)
 
 
 def _check_version(version: str, known=("v4", "v5")) -> str:
@@ -203,6 +208,12 @@ class LocomotionEnv(Env, abc.ABC):
 
     def _uniform_noise(self, key: jax.Array, scale: float, size: int) -> jax.Array:
         return jax.random.uniform(key, (size,), jnp.float32, -scale, scale)
+
+    def _uniform_reset(self, key: jax.Array, scale: float) -> tuple[jax.Array, jax.Array]:
+        """Gymnasium's usual reset: qpos0 + U(-scale, scale), qvel 0 + U(-scale, scale)."""
+        qpos_key, qvel_key = jax.random.split(key)
+        return (self.init_qpos + self._uniform_noise(qpos_key, scale, self.mj_model.nq),
+                self.init_qvel + self._uniform_noise(qvel_key, scale, self.mj_model.nv))
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(version={self.version!r}, "

@@ -45,8 +45,8 @@ class HalfCheetah(LocomotionEnv):
 
     def _reset_noise(self, key):
         qpos_key, qvel_key = jax.random.split(key)
-        qpos = self.init_qpos + self._uniform_noise(qpos_key, self.reset_noise_scale, self.mj_model.nq)
+        scale = self.reset_noise_scale
+        qpos = self.init_qpos + self._uniform_noise(qpos_key, scale, self.mj_model.nq)
         # Gymnasium draws the cheetah's initial velocity from a Gaussian, not a uniform.
-        qvel = self.init_qvel + self.reset_noise_scale * jax.random.normal(
-            qvel_key, (self.mj_model.nv,), jnp.float32)
+        qvel = self.init_qvel + scale * jax.random.normal(qvel_key, (self.mj_model.nv,))
         return qpos, qvel

@@ -12,15 +12,9 @@ v4 differs only in the healthy reward: it is paid on every step, including the t
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from cac_jax.envs.base import LocomotionEnv
-
-
-def _inside(x, low, high):
-    """Gymnasium's open-interval test `low < x < high`."""
-    return jnp.logical_and(low < x, x < high)
+from cac_jax.envs.base import LocomotionEnv, inside
 
 
 class Hopper(LocomotionEnv):
@@ -56,8 +50,8 @@ class Hopper(LocomotionEnv):
     def _is_healthy(self, data):
         z, angle = data.qpos[1], data.qpos[2]
         state = jnp.concatenate([data.qpos[2:], data.qvel])  # Gymnasium: state_vector()[2:]
-        return (jnp.all(_inside(state, *self.healthy_state_range))
-                & _inside(z, *self.healthy_z_range) & _inside(angle, *self.healthy_angle_range))
+        return (jnp.all(inside(state, *self.healthy_state_range))
+                & inside(z, *self.healthy_z_range) & inside(angle, *self.healthy_angle_range))
 
     def _reward_terms(self, x_velocity, action, healthy):
         if self.version == "v4":
@@ -71,7 +65,4 @@ class Hopper(LocomotionEnv):
         }
 
     def _reset_noise(self, key):
-        qpos_key, qvel_key = jax.random.split(key)
-        qpos = self.init_qpos + self._uniform_noise(qpos_key, self.reset_noise_scale, self.mj_model.nq)
-        qvel = self.init_qvel + self._uniform_noise(qvel_key, self.reset_noise_scale, self.mj_model.nv)
-        return qpos, qvel
+        return self._uniform_reset(key, self.reset_noise_scale)

@@ -11,11 +11,9 @@ v4 also pays the healthy reward on the terminating step (see `hopper.py`).
 """
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
-from cac_jax.envs.base import LocomotionEnv
-from cac_jax.envs.hopper import _inside
+from cac_jax.envs.base import LocomotionEnv, inside
 
 
 class Walker2d(LocomotionEnv):
@@ -49,7 +47,7 @@ class Walker2d(LocomotionEnv):
 
     def _is_healthy(self, data):
         z, angle = data.qpos[1], data.qpos[2]
-        return _inside(z, *self.healthy_z_range) & _inside(angle, *self.healthy_angle_range)
+        return inside(z, *self.healthy_z_range) & inside(angle, *self.healthy_angle_range)
 
     def _reward_terms(self, x_velocity, action, healthy):
         if self.version == "v4":
@@ -63,7 +61,4 @@ class Walker2d(LocomotionEnv):
         }
 
     def _reset_noise(self, key):
-        qpos_key, qvel_key = jax.random.split(key)
-        qpos = self.init_qpos + self._uniform_noise(qpos_key, self.reset_noise_scale, self.mj_model.nq)
-        qvel = self.init_qvel + self._uniform_noise(qvel_key, self.reset_noise_scale, self.mj_model.nv)
-        return qpos, qvel
+        return self._uniform_reset(key, self.reset_noise_scale)
