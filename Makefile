@@ -11,7 +11,7 @@ SEEDS ?= 4
 STEPS ?= 100000
 ARGS ?=
 
-.PHONY: install test train dataset behavior bench bench-quick coverage ood bangbang clean-venv
+.PHONY: install test train dataset behavior bench bench-quick coverage ood bangbang reproduce reproduce-dry-run clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -44,6 +44,14 @@ ood: $(STAMP)
 
 bangbang: $(STAMP)
 	$(PY) -m experiments.bangbang --task all $(ARGS)
+
+# The paper reproduction (GPU-sized): PART = table1 | figure1 | stability | ablations | grid | theorems | report | all
+PART ?= all
+reproduce: $(STAMP)
+	$(PY) -m experiments.reproduce $(PART) $(ARGS)
+
+reproduce-dry-run: $(STAMP)
+	$(PY) -m experiments.reproduce $(PART) --dry-run $(ARGS)
 
 bench: $(STAMP)
 	$(PY) -m experiments.bench $(ARGS)
