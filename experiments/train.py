@@ -256,7 +256,7 @@ def main(argv=None):
         if env_name is None:
             return None
         from cac_jax.evaluate import evaluate_seeds
-        params = jax.vmap(agent.policy_params)(state)
+        params = jax.vmap(agent.policy_params)(state.agent)
         result = evaluate_seeds(policy, params, env_name, args.eval_episodes, eval_key, backend=args.eval_backend)
         rows = [{"step": step, "seed": s, "return_mean": float(result.mean_return[s]),
                  "return_std": float(result.std_return[s]), "normalized_score": float(result.normalized_mean[s])}

@@ -111,3 +111,21 @@ def test_nan_stops_the_run_and_keeps_the_last_good_checkpoint(dataset_file, tmp_
     assert "non-finite critic_loss" in capsys.readouterr().err
     step, _ = final_state(run_dir)
     assert step == 200
+
+
+def test_evaluation_in_gymnasium_writes_scores_and_plot(dataset_file, tmp_path, capsys):
+    """The toy data has hopper's sizes (11 / 3), so the driver can evaluate in Hopper-v5."""
+    run_dir = str(tmp_path / "eval")
+    args = ["--env", dataset_file, "--run-dir", run_dir, "--eval-env", "hopper", "--eval-backend", "gym",
+            "--eval-episodes", "2", "--seeds", "2", "--steps", "200", "--log-every", "100", "--calib-every", "20",
+            "--chunk", "200", "--batch-size", "32", "--set", "hidden=(16, 16)"]
+    assert cli.main(args) == 0
+    assert "final D4RL-normalised score on hopper" in capsys.readouterr().out
+    rows = cli.CsvLog(os.path.join(run_dir, "eval.csv"))
+    with open(rows.path) as f:
+        lines = f.read().strip().splitlines()
+    assert lines[0].startswith("step,seed,return_mean") and len(lines) == 3  # header + 2 seeds
+    summary = json.load(open(os.path.join(run_dir, "summary.json")))
+    assert len(summary["normalized_score_per_seed"]) == 2
+    assert summary["env"] == "hopper" and np.isfinite(summary["normalized_score_mean"])
+    assert os.path.exists(os.path.join(run_dir, "eval_score.png"))
