@@ -276,7 +276,6 @@ def load_policy(env: str, level: str):
 
 def behavior_policy_fn(env_name: str, hidden=(256, 256)):
     """The policy function matching committed actor params (a SAC tanh-Gaussian actor)."""
-    from cac_jax.envs import ENV_CLASSES  # noqa: F401
     from cac_jax.data.validate import ENV_DIMS
     obs_dim, act_dim = ENV_DIMS[env_name]
     nets = sac.make_networks(dataclasses.replace(sac.PRESETS["sac-online"], hidden=hidden), obs_dim, act_dim)
@@ -340,7 +339,8 @@ def rollout_gym(env_name: str, policy, params, num_transitions: int, num_envs: i
             next_obs, reward, terminated, truncated, _ = e.step(actions[i])
             ep_step[i] += 1
             timeout = (ep_step[i] >= MAX_EPISODE_STEPS or truncated) and not terminated
-            for k, v in (("observations", obs[i]), ("actions", actions[i]), ("rewards", reward),
+            # copies: obs is overwritten in place below, and a view would record the *next* state
+            for k, v in (("observations", obs[i].copy()), ("actions", actions[i]), ("rewards", reward),
                          ("next_observations", next_obs), ("terminals", terminated), ("timeouts", timeout)):
                 row[k].append(v)
             if terminated or timeout:

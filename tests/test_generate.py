@@ -1,0 +1,56 @@
+"""The dataset generator: deterministic rollouts of committed policies, level choice, medium-replay."""
+import numpy as np
+import pytest
+
+from cac_jax.data import generate, load_dataset
+
+
+@pytest.fixture(scope="module")
+def medium():
+    params, digest, info = generate.load_policy("hopper", "medium")
+    return params, generate.behavior_policy_fn("hopper", tuple(info["hidden"]))
+
+
+def test_committed_policy_hash_matches_its_card(medium):
+    _, digest, info = generate.load_policy("hopper", "medium")
+    assert digest == info["sha256"]
+
+
+def test_gym_rollout_is_deterministic_for_a_seed(medium, tmp_path, monkeypatch):
+    params, policy = medium
+    a = generate.rollout_gym("hopper", policy, params, 120, 4, seed=3)
+    b = generate.rollout_gym("hopper", policy, params, 120, 4, seed=3)
+    c = generate.rollout_gym("hopper", policy, params, 120, 4, seed=4)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(a["actions"], c["actions"])
+    assert a["observations"].shape == (120, 11) and a["qpos"].shape == (120, 6)
+    # each stream of 30 steps ends with a timeout unless it terminated there
+    ends = np.arange(29, 120, 30)
+    assert np.all(a["timeouts"][ends] | a["terminals"][ends])
+    assert not np.any(a["timeouts"] & a["terminals"])
+    # within a stream, next_observations[t] is observations[t+1] unless an episode ended at t
+    cut = a["terminals"] | a["timeouts"]
+    same = ~cut[:-1] & (np.arange(119) % 30 != 29)
+    np.testing.assert_array_equal(a["next_observations"][:-1][same], a["observations"][1:][same])
+    # the written file loads through the normal loader with its card in metadata/
+    monkeypatch.setattr(generate, "CARDS_DIR", str(tmp_path / "cards"))
+    card = generate.write_dataset("hopper-medium", a, {"recipe": "test"}, path=tmp_path / "h.hdf5")
+    ds = load_dataset(str(tmp_path / "h.hdf5"), env="hopper")
+    assert ds.size == 120 and card["transitions"] == 120
+    assert card["episodes"] == int(np.max(np.asarray(ds.episode_ids))) + 1
+    np.testing.assert_allclose(card["return_mean"], generate.episode_returns(a).mean())
+
+
+def test_choose_levels_and_replay_until():
+    snaps = [(0, None, None), (10, None, 100.0), (20, None, 310.0), (30, None, 500.0), (40, None, 900.0)]
+    run = generate.BehaviorRun(snaps, None, None, 0.0)
+    assert generate.choose_levels(run) == (0, 2, 4)  # 310 is nearest 900 / 3
+    t, e = 5, 2
+    buf = generate.Buffer(*(np.zeros((t, e) + s, dt) for s, dt in
+                            [((3,), np.float32), ((1,), np.float32), ((), np.float32), ((3,), np.float32),
+                             ((), bool), ((), bool), ((2,), np.float32), ((2,), np.float32)]))
+    buf = buf._replace(rewards=np.arange(t * e, dtype=np.float32).reshape(t, e))
+    out = generate.replay_until(buf, env_steps=6, num_envs=e)  # 3 vector steps
+    np.testing.assert_array_equal(out["rewards"], [0, 2, 4, 1, 3, 5])  # env stream by env stream
+    np.testing.assert_array_equal(out["timeouts"], [False, False, True, False, False, True])
