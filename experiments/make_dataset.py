@@ -188,7 +188,11 @@ def main(argv=None):
 
 def install_maker():
     """Let `load_dataset` make a missing project dataset on demand (used by experiments.train)."""
-    set_dataset_maker(lambda name, path: make_named(name, path))
+    def maker(name, path):
+        print(f"{name} is not in the cache: generating {path} from the committed behavior policy "
+              f"(1M transitions; about 3 minutes on a CPU, seconds on a GPU)", flush=True)
+        make_named(name, path)
+    set_dataset_maker(maker)
 
 
 if __name__ == "__main__":

@@ -329,7 +329,8 @@ def rollout_gym(env_name: str, policy, params, num_transitions: int, num_envs: i
     rec = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals",
                            "timeouts", "qpos", "qvel")}
     key = jax.random.PRNGKey(seed)
-    for t in range(steps):
+    from tqdm.auto import tqdm
+    for t in tqdm(range(steps), desc=f"rollout {env_name}", unit="step", unit_scale=num_envs, leave=False):
         actions = np.asarray(act(params, jnp.asarray(obs), jax.random.fold_in(key, t)))
         row = {k: [] for k in rec}
         for i, e in enumerate(envs):
