@@ -11,6 +11,7 @@ k = ceil((n + 1)(1 - alpha)), and +inf when k > n. Two traps are avoided on purp
 """
 from __future__ import annotations
 
+import math
 from fractions import Fraction
 from functools import partial
 from typing import Callable, Optional
@@ -23,6 +24,11 @@ import jax.numpy as jnp
 _MAX_DENOMINATOR = 10 ** 4
 
 
+def _static_fraction(alpha) -> Fraction:
+    """A Python alpha as the decimal it prints as (0.1 -> 1/10), denominator at most 10**4."""
+    return Fraction(str(alpha) if isinstance(alpha, float) else alpha).limit_denominator(_MAX_DENOMINATOR)
+
+
 def conformal_rank(n, alpha):
     """k = ceil((n + 1)(1 - alpha)), the 1-based rank of the conformal threshold.
 
@@ -32,7 +38,7 @@ def conformal_rank(n, alpha):
     n = jnp.asarray(n, jnp.int32)
     big_n = n + 1
     if isinstance(alpha, (float, int, Fraction)) and not isinstance(alpha, bool):
-        frac = Fraction(str(alpha) if isinstance(alpha, float) else alpha).limit_denominator(_MAX_DENOMINATOR)
+        frac = _static_fraction(alpha)
         p, q = frac.numerator, frac.denominator
         # floor(N p / q) without overflow: N = a q + b  ->  a p + floor(b p / q).
         floor_na = (big_n // q) * p + ((big_n % q) * p) // q
@@ -71,11 +77,16 @@ def conformal_quantile(scores, alpha, mask=None):
 
 
 def min_calibration_size(alpha) -> int:
-    """Smallest n for which the conformal threshold at `alpha` is finite (k <= n)."""
-    n = 1
-    while int(conformal_rank(n, alpha)) > n:
-        n += 1
-    return n
+    """Smallest n for which the conformal threshold at `alpha` is finite (k <= n).
+
+    ceil(x) <= n <=> x <= n for integer n, so (n + 1)(1 - alpha) <= n, i.e. n >= (1 - alpha) / alpha:
+    the answer is ceil((1 - alpha) / alpha) in exact rationals (alpha read as the decimal it prints
+    as, like `conformal_rank`). alpha = 0.1 -> 9, 0.05 -> 19, 0.18 -> 5.
+    """
+    a = _static_fraction(alpha)
+    if not 0 < a < 1:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
+    return max(1, math.ceil((1 - a) / a))
 
 
 def residual_scores(q_values, rewards, terminals, next_values, gamma):

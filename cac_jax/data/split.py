@@ -11,6 +11,7 @@ from fractions import Fraction
 
 import numpy as np
 
+from cac_jax import conformal
 from cac_jax.data.build import episode_lengths, renumber_episodes, take_rows
 from cac_jax.types import Dataset, OfflineData
 
@@ -36,18 +37,8 @@ def conformal_rank_exact(n: int, alpha) -> int:
     return math.ceil((n + 1) * (1 - _exact(alpha)))
 
 
-def min_calib_size(alpha) -> int:
-    """Smallest n with ceil((n + 1)(1 - alpha)) <= n, i.e. a finite split-conformal quantile.
-
-    ceil(x) <= n  <=>  x <= n for integer n, so the condition is (n + 1)(1 - alpha) <= n, i.e.
-    n >= (1 - alpha) / alpha; the answer is ceil((1 - alpha) / alpha) in exact rationals, alpha read
-    as the decimal it prints as. alpha = 0.1 -> 9 (ceil(10 * 0.9) = 9 <= 9); alpha = 0.18 -> 5.
-    alpha must lie in (0, 1).
-    """
-    a = _exact(alpha)
-    if not 0 < a < 1:
-        raise ValueError(f"alpha must lie in (0, 1), got {alpha!r}")
-    return max(1, math.ceil((1 - a) / a))
+# The smallest calibration set with a finite threshold: one definition, in cac_jax.conformal.
+min_calib_size = conformal.min_calibration_size
 
 
 def split_by_episode(dataset: Dataset, calib_ratio: float = 0.1, seed: int = 0, *,
