@@ -57,6 +57,23 @@ def inside(x, low, high):
     return jnp.logical_and(low < x, x < high)
 
 
+def upright_reward_terms(env, x_velocity, action, healthy) -> Dict[str, jax.Array]:
+    """Hopper's and Walker2d's reward terms (forward, control cost, survive), shared by both.
+
+    v4 pays the healthy reward on the terminating step too (when terminate_when_unhealthy);
+    v5 pays it only while healthy.
+    """
+    if env.version == "v4":
+        survive = jnp.where(healthy | env.terminate_when_unhealthy, env.healthy_reward, 0.0)
+    else:
+        survive = jnp.where(healthy, env.healthy_reward, 0.0)
+    return {
+        "reward_forward": env.forward_reward_weight * x_velocity,
+        "reward_ctrl": -env.ctrl_cost_weight * jnp.sum(jnp.square(action)),
+        "reward_survive": survive,
+    }
+
+
 def _check_version(version: str, known=("v4", "v5")) -> str:
     if version not in known:
         raise ValueError(f"unknown env version {version!r}; known versions: {list(known)}")

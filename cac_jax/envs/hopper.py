@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from cac_jax.envs.base import LocomotionEnv, inside
+from cac_jax.envs.base import LocomotionEnv, inside, upright_reward_terms
 
 
 class Hopper(LocomotionEnv):
@@ -54,15 +54,7 @@ class Hopper(LocomotionEnv):
                 & inside(z, *self.healthy_z_range) & inside(angle, *self.healthy_angle_range))
 
     def _reward_terms(self, x_velocity, action, healthy):
-        if self.version == "v4":
-            survive = jnp.where(healthy | self.terminate_when_unhealthy, self.healthy_reward, 0.0)
-        else:
-            survive = jnp.where(healthy, self.healthy_reward, 0.0)
-        return {
-            "reward_forward": self.forward_reward_weight * x_velocity,
-            "reward_ctrl": -self.ctrl_cost_weight * jnp.sum(jnp.square(action)),
-            "reward_survive": survive,
-        }
+        return upright_reward_terms(self, x_velocity, action, healthy)
 
     def _reset_noise(self, key):
         return self._uniform_reset(key, self.reset_noise_scale)
