@@ -202,7 +202,7 @@ def train_behavior(cfg: BehaviorConfig, out_dir: Optional[str] = None, progress:
         params = carry[0].actor.params
         result = evaluate(agent.policy, params, cfg.env, cfg.eval_episodes, eval_key, backend="mjx")
         snapshots.append((steps_done, jax.device_get(params), float(result.mean_return)))
-        save_snapshot(out_dir, steps_done, snapshots[-1][1], float(result.mean_return))
+        save_snapshot(out_dir, steps_done, snapshots[-1][1], float(result.mean_return), time.time() - start)
         bar.update(cfg.snapshot_every)
         bar.set_postfix(ret=f"{result.mean_return:.0f}",
                         q=f"{float(np.mean(metrics['q_mean'])):.0f}" if metrics else "-")
@@ -422,8 +422,9 @@ def _should_stop(cfg: BehaviorConfig, start: float, steps_done: int, eval_return
     return False
 
 
-def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return) -> None:
-    """Persist a snapshot as soon as it exists, so a killed run loses nothing it evaluated."""
+def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return, seconds: float = 0.0) -> None:
+    """Persist a snapshot as soon as it exists, so a killed run loses nothing it evaluated.
+    curve.csv rows: env steps, evaluated return, wall seconds since training started."""
     if out_dir is None:
         return
     os.makedirs(out_dir, exist_ok=True)
@@ -433,7 +434,7 @@ def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return) -> No
         f.write(blob)
     os.replace(tmp, os.path.join(out_dir, f"snapshot_{steps:08d}.msgpack"))
     with open(os.path.join(out_dir, "curve.csv"), "a") as f:
-        f.write(f"{steps},{'' if eval_return is None else f'{eval_return:.3f}'}\n")
+        f.write(f"{steps},{'' if eval_return is None else f'{eval_return:.3f}'},{seconds:.1f}\n")
 
 
 def partial_jit_donate(fn):
@@ -525,7 +526,7 @@ def train_behavior_gym(cfg: BehaviorConfig, out_dir: Optional[str] = None, progr
             params = jax.device_get(agent_state.actor.params)
             result = evaluate(agent.policy, params, cfg.env, cfg.eval_episodes, eval_key, backend="gym")
             snapshots.append((steps_done, params, float(result.mean_return)))
-            save_snapshot(out_dir, steps_done, params, float(result.mean_return))
+            save_snapshot(out_dir, steps_done, params, float(result.mean_return), time.time() - start)
             bar.set_postfix(ret=f"{result.mean_return:.0f}",
                             q=f"{float(metrics['q_mean']):.0f}" if metrics else "-")
             if _should_stop(cfg, start, steps_done, float(result.mean_return)):
