@@ -29,12 +29,14 @@ from cac_jax.types import Agent, OfflineData
 class TrainConfig:
     """steps: gradient updates in the whole run (Table 4: 100k). batch_size: Table 4's 256.
     calib_every: updates between recalibrations (Table 4: 50). log_every: metric stride in updates
-    (a multiple of calib_every; metrics are averaged over each stride)."""
+    (a multiple of calib_every; metrics are averaged over each stride). unroll: updates per iteration
+    of the compiled inner loop (lax.scan's `unroll`; a speed knob only, results are unchanged)."""
 
     steps: int = 100_000
     batch_size: int = 256
     calib_every: int = 50
     log_every: int = 1000
+    unroll: int = 1
 
     @property
     def num_blocks(self) -> int:
@@ -45,7 +47,7 @@ class TrainConfig:
         return self.log_every // self.calib_every
 
     def validate(self):
-        for name in ("steps", "batch_size", "calib_every", "log_every"):
+        for name in ("steps", "batch_size", "calib_every", "log_every", "unroll"):
             value = getattr(self, name)
             if not isinstance(value, int) or value <= 0:
                 raise ValueError(f"train config field {name!r} must be a positive integer, got {value!r}")
@@ -103,7 +105,7 @@ def make_trainer(agent: Agent, config: TrainConfig) -> Trainer:
             batch = sample_batch(data.train, batch_key, config.batch_size)
             return agent.update(state, batch, step_key)
 
-        agent_state, metrics = jax.lax.scan(one_update, agent_state, update_keys[:-1])
+        agent_state, metrics = jax.lax.scan(one_update, agent_state, update_keys[:-1], unroll=config.unroll)
         agent_state, calib_metrics = agent.calibrate(agent_state, data.calib, update_keys[-1])
         return agent_state, (jax.tree.map(jnp.mean, metrics), calib_metrics)
 

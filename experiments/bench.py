@@ -116,11 +116,11 @@ def synthetic_data(num_rows: int, key) -> OfflineData:
     return jax.block_until_ready(OfflineData(train, calib))
 
 
-def train_config(steps: int) -> TrainConfig:
+def train_config(steps: int, unroll: int = 1) -> TrainConfig:
     """Table 4's batch 256 and calibration every 50 updates; metric blocks of 1000 updates as in
-    the default run (or one block for short runs)."""
+    the default run (or one block for short runs); `unroll` updates per compiled loop iteration."""
     log_every = 1000 if steps % 1000 == 0 else steps
-    return TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=log_every).validate()
+    return TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=log_every, unroll=unroll).validate()
 
 
 def sweep_devices(num_runs: int):
@@ -165,10 +165,10 @@ def fit_steps(requested: int, updates_per_s: float | None, num_runs: int, max_ca
     return max(50, steps)
 
 
-def bench_train(agent, data, num_runs: int, steps: int, repeats: int, max_call_s=None) -> dict:
+def bench_train(agent, data, num_runs: int, steps: int, repeats: int, max_call_s=None, unroll: int = 1) -> dict:
     """updates/s of the scanned, vmapped, sharded training program. When the warm-up call took
     longer than `max_call_s`, a single timed call is made (slow algorithms on a CPU)."""
-    sweep = sharding.make_sweep(make_train(agent, train_config(steps)), num_runs, sweep_devices(num_runs))
+    sweep = sharding.make_sweep(make_train(agent, train_config(steps, unroll)), num_runs, sweep_devices(num_runs))
     placed = sweep.place(sharding.seed_keys(range(num_runs)), data)
     start = time.perf_counter()
     compiled = sweep.lower(*placed).compile()
@@ -185,9 +185,9 @@ def bench_train(agent, data, num_runs: int, steps: int, repeats: int, max_call_s
             "updates_per_s_per_seed": steps / median}
 
 
-def bench_compile(agent, data) -> dict:
+def bench_compile(agent, data, unroll: int = 1) -> dict:
     """lower + compile of the whole default-length (100k updates) training program, one seed."""
-    sweep = sharding.make_sweep(make_train(agent, train_config(FULL_STEPS)), 1, jax.local_devices()[:1])
+    sweep = sharding.make_sweep(make_train(agent, train_config(FULL_STEPS, unroll)), 1, jax.local_devices()[:1])
     placed = sweep.place(sharding.seed_keys([0]), data)
     start = time.perf_counter()
     lowered = sweep.lower(*placed)
@@ -451,6 +451,7 @@ def parse_args(argv=None):
                         "calls whose warm-up exceeded it once (default none; quick 15)")
     p.add_argument("--budget-s", type=float, default=None,
                    help="stop starting new measurements after this many seconds (the rest is marked skipped)")
+    p.add_argument("--unroll", type=int, default=1, help="updates per compiled loop iteration (TrainConfig.unroll)")
     p.add_argument("--out", default=None, help="JSON output path (default results/bench.json)")
     p.add_argument("--md", default=None, help="also write the Markdown tables here")
     p.add_argument("--render", default=None, metavar="JSON[,JSON...]",
@@ -508,7 +509,8 @@ def main(argv=None):
                      "calib_fraction": CALIB_FRACTION, "batch_size": 256, "calib_every": 50,
                      "loop_steps": args.loop_steps, "eval_episodes": args.eval_episodes,
                      "eval_max_steps": args.eval_max_steps, "gen_envs": args.gen_envs,
-                     "gen_steps": args.gen_steps, "max_call_s": args.max_call_s, "argv": sys.argv[1:]},
+                     "gen_steps": args.gen_steps, "max_call_s": args.max_call_s, "unroll": args.unroll,
+                     "argv": sys.argv[1:]},
         "train": {}, "compile": {}, "python_loop": {}, "eval": {}, "env_steps": None, "notes": []}
     if results["device"]["platform"] == "cpu":
         results["notes"].append("CPU: numbers are indicative (2 shared cores); targets are for an H100-class GPU.")
@@ -562,7 +564,8 @@ def main(argv=None):
                     save()
                     continue
                 m = attempt(f"{name} x{num_runs}",
-                            lambda: bench_train(agent, data, num_runs, steps, args.repeats, args.max_call_s))
+                            lambda: bench_train(agent, data, num_runs, steps, args.repeats, args.max_call_s,
+                                                args.unroll))
                 if num_runs == 1 and "updates_per_s_total" in m:
                     rate1 = m["updates_per_s_total"]
                 per_runs[str(num_runs)] = m
@@ -572,7 +575,7 @@ def main(argv=None):
                               f"compile {m['compile_s']:.1f}s)")
                 save()
         if "compile" not in args.skip:
-            m = attempt(f"{name} compile", lambda: bench_compile(agent, data))
+            m = attempt(f"{name} compile", lambda: bench_compile(agent, data, args.unroll))
             results["compile"][name] = m
             if "total_s" in m:
                 clock.log(f"{name}: compile of the {FULL_STEPS:,}-step program {m['total_s']:.1f}s "

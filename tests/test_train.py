@@ -89,3 +89,16 @@ def test_config_validation_names_the_field(data):
         agents.get_config("nope")
     with pytest.raises(ValueError, match="unknown config field"):
         agents.get_config("csac", not_a_field=1)
+
+
+def test_unrolled_inner_loop_gives_the_same_run(data):
+    """`unroll` is a speed knob: 5 updates per loop iteration must reproduce the rolled run."""
+    agent = csac.make(CFG, 11, 3)
+    key = jax.random.PRNGKey(3)
+    rolled_state, rolled = jax.jit(make_train(agent, TRAIN))(key, data)
+    unrolled_state, unrolled = jax.jit(make_train(agent, dataclasses.replace(TRAIN, unroll=5)))(key, data)
+    for a, b in zip(jax.tree.leaves(rolled_state), jax.tree.leaves(unrolled_state)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(rolled["q_alpha"]), np.asarray(unrolled["q_alpha"]), rtol=1e-4)
+    with pytest.raises(ValueError, match="'unroll'"):
+        TrainConfig(unroll=0).validate()
