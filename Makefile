@@ -11,7 +11,7 @@ SEEDS ?= 4
 STEPS ?= 100000
 ARGS ?=
 
-.PHONY: install test train dataset behavior bench bench-quick coverage ood bangbang reproduce reproduce-dry-run clean-venv
+.PHONY: install test train baselines dataset behavior bench bench-quick coverage ood bangbang reproduce reproduce-dry-run clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,11 @@ test: $(STAMP)
 
 train: $(STAMP)
 	$(PY) -m experiments.train --env $(ENV) --algo $(ALGO) --seeds $(SEEDS) --steps $(STEPS) $(ARGS)
+
+# Every baseline beside Conformal SAC on ENV (300k updates x SEEDS seeds each), then results/baselines.md.
+BASELINE_STEPS ?= 300000
+baselines: $(STAMP)
+	$(PY) -m experiments.baselines --env $(ENV) --steps $(BASELINE_STEPS) --seeds $(SEEDS) --run $(ARGS)
 
 dataset: $(STAMP)
 	$(PY) -m experiments.make_dataset $(ENV) $(ARGS)
