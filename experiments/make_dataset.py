@@ -122,10 +122,11 @@ def train_behavior(args) -> None:
     print(f"{env}: levels (snapshot index) {dict(zip(ROLLOUT_KINDS, idx))}, trained {run.seconds:.0f}s on {backend}")
     from cac_jax.evaluate import evaluate
     policy = generate.behavior_policy_fn(env, cfg.hidden)
-    episodes = 100 if backend == "mjx" else args.reference_episodes
+    ref_backend = backend if args.reference_backend == "auto" else args.reference_backend
+    episodes = 100 if ref_backend == "mjx" else args.reference_episodes
     refs = {}
     for level, i in zip(ROLLOUT_KINDS, idx):
-        res = evaluate(policy, run.snapshots[i][1], env, episodes, jax.random.PRNGKey(123), backend=backend,
+        res = evaluate(policy, run.snapshots[i][1], env, episodes, jax.random.PRNGKey(123), backend=ref_backend,
                        deterministic=False)
         refs[level] = {"return_mean": float(res.mean_return), "return_std": float(res.std_return),
                        "normalized": float(res.normalized_mean), "episodes": episodes, "stochastic": True}
@@ -160,6 +161,8 @@ def main(argv=None):
     p.add_argument("--max-seconds", type=float, default=None, help="stop behavior training after this long")
     p.add_argument("--stop-at-return", type=float, default=None, help="stop once a snapshot evaluates this high (default: STOP_AT_NORMALIZED)")
     p.add_argument("--reference-episodes", type=int, default=20, help="episodes per reference return (gym)")
+    p.add_argument("--reference-backend", default="auto", choices=("auto", "mjx", "gym"),
+                   help="simulator of the reference returns (default: the training backend; gym skips an MJX compile)")
     p.add_argument("--write-datasets", action="store_true", help="with --train-behavior: write all five datasets")
     p.add_argument("--transitions", type=int, default=1_000_000)
     p.add_argument("--streams", type=int, default=None, help="parallel rollout streams (default 1000 mjx / 10 gym)")
