@@ -5,7 +5,8 @@
                                                                      # commit them, write all 5 kinds
 Kinds: random, medium, expert (1M transitions rolled out of datasets/policies/<env>-<kind>.msgpack),
 medium-expert (medium + expert), medium-replay (every transition the behavior run collected until
-the medium snapshot: it needs that run, so it is written by --train-behavior).
+the medium snapshot: written by --train-behavior --write-datasets, or rebuilt later by re-running the
+recorded behavior run to the medium snapshot, checked against the committed medium policy's hash).
 """
 from __future__ import annotations
 
@@ -79,10 +80,42 @@ def make_named(name: str, path=None, transitions: int = 1_000_000, num_envs: int
         arrays = generate.concat_arrays(*parts)
         recipe = {"recipe": "medium + expert, concatenated",
                   "parts": [generate.read_card(f"{env}-{p}") for p in ("medium", "expert")]}
-    else:
-        raise FileNotFoundError(f"{name}: medium-replay is the behavior run's own replay buffer; make it with "
-                                f"`python -m experiments.make_dataset --train-behavior {env}` (GPU)")
+    else:  # medium-replay: the behavior run's own buffer, rebuilt by re-running that run
+        return rebuild_medium_replay(env, path)
     return generate.write_dataset(name, arrays, recipe, path)
+
+
+def rebuild_medium_replay(env: str, path=None) -> dict:
+    """Write <env>-medium-replay by re-running the committed behavior run (its config and seed, from
+    the medium policy's side-car) until the medium snapshot, and check the re-run reached the very
+    same medium parameters (sha256) before trusting its buffer."""
+    _, medium_sha, info = generate.load_policy(env, "medium")
+    cfg_fields = info.get("behavior_config")
+    if not cfg_fields or info.get("env_steps") is None:
+        raise FileNotFoundError(f"{generate.policy_path(env, 'medium')} records no behavior run to replay")
+    backend = info.get("train_backend", "gym")
+    if backend == "mjx" and jax.default_backend() != "gpu":
+        print(f"warning: the {env} behavior run was made in MJX; re-running it without a GPU is very slow",
+              file=sys.stderr)
+    until = int(info["env_steps"])
+    cfg_fields = {**cfg_fields, "hidden": tuple(cfg_fields["hidden"]), "env_steps": until,
+                  "max_seconds": None, "stop_at_return": None}
+    cfg = generate.BehaviorConfig(**cfg_fields).validate()
+    print(f"{env}-medium-replay: re-running the {backend} behavior run (seed {cfg.seed}) to {until} env steps",
+          flush=True)
+    trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
+    start = time.time()
+    run = trainer(cfg, out_dir=None)
+    final_sha = generate.params_sha256(run.snapshots[-1][1])
+    if final_sha != medium_sha:
+        raise ValueError(f"{env}: the re-run ended with actor parameters {final_sha[:12]}, not the committed "
+                         f"medium policy's {medium_sha[:12]}: the run did not repeat (other device or versions?)")
+    replay = generate.replay_until(run.buffer, until, cfg.num_envs)
+    return generate.write_dataset(f"{env}-medium-replay", replay, {
+        "recipe": "every transition of the behavior run until the medium snapshot (re-run; its final "
+                  "actor matched the committed medium policy's sha256)", "seed": cfg.seed,
+        "behavior_config": dataclasses.asdict(cfg), "until_env_steps": until, "backend": backend,
+        "policy_sha256": medium_sha, "seconds": round(time.time() - start, 1)}, path)
 
 
 def train_behavior(args) -> None:
@@ -192,8 +225,10 @@ def main(argv=None):
 def install_maker():
     """Let `load_dataset` make a missing project dataset on demand (used by experiments.train)."""
     def maker(name, path):
-        print(f"{name} is not in the cache: generating {path} from the committed behavior policy "
-              f"(1M transitions; about 3 minutes on a CPU, seconds on a GPU)", flush=True)
+        how = ("re-running the behavior run to its medium snapshot (tens of minutes on a CPU)"
+               if name.endswith("medium-replay") else
+               "from the committed behavior policy (1M transitions; about 3 minutes on a CPU)")
+        print(f"{name} is not in the cache: generating {path} {how}", flush=True)
         make_named(name, path)
     set_dataset_maker(maker)
 

@@ -54,3 +54,32 @@ def test_choose_levels_and_replay_until():
     out = generate.replay_until(buf, env_steps=6, num_envs=e)  # 3 vector steps
     np.testing.assert_array_equal(out["rewards"], [0, 2, 4, 1, 3, 5])  # env stream by env stream
     np.testing.assert_array_equal(out["timeouts"], [False, False, True, False, False, True])
+
+
+def test_medium_replay_rebuild_repeats_the_run_and_checks_the_medium_hash(tmp_path, monkeypatch):
+    """A tiny Gymnasium behavior run; medium = its 200-step snapshot. Re-running the recorded config
+    must give back exactly that run's first 200 steps, and a medium policy that the re-run does not
+    reproduce must be refused."""
+    import dataclasses
+
+    from experiments import make_dataset
+
+    monkeypatch.setattr(generate, "POLICIES_DIR", str(tmp_path / "policies"))
+    monkeypatch.setattr(generate, "CARDS_DIR", str(tmp_path / "cards"))
+    cfg = generate.BehaviorConfig(env="hopper", num_envs=2, env_steps=400, start_steps=100, updates_per_step=1,
+                                  batch_size=32, snapshot_every=100, eval_episodes=1, hidden=(16, 16))
+    run = generate.train_behavior_gym(cfg, out_dir=None, progress=False)
+    info = {"hidden": [16, 16], "behavior_config": dataclasses.asdict(cfg), "train_backend": "gym"}
+    steps, params, _ = run.snapshots[2]
+    assert steps == 200
+    generate.save_policy(generate.policy_path("hopper", "medium"), params, {**info, "env_steps": steps})
+    card = make_dataset.rebuild_medium_replay("hopper", path=tmp_path / "mr.hdf5")
+    got = make_dataset.read_arrays(tmp_path / "mr.hdf5")
+    want = generate.replay_until(run.buffer, 200, cfg.num_envs)
+    assert card["transitions"] == 200
+    for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        np.testing.assert_array_equal(got[k], want[k])
+    # the 300-step parameters claimed as the 200-step medium: the re-run cannot reproduce them
+    generate.save_policy(generate.policy_path("hopper", "medium"), run.snapshots[3][1], {**info, "env_steps": 200})
+    with pytest.raises(ValueError, match="did not repeat"):
+        make_dataset.rebuild_medium_replay("hopper", path=tmp_path / "bad.hdf5")

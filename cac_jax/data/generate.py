@@ -247,10 +247,19 @@ def policy_path(env: str, level: str) -> str:
     return os.path.join(POLICIES_DIR, f"{env}-{level}.msgpack")
 
 
+def _params_blob(params) -> bytes:
+    return flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
+
+
+def params_sha256(params) -> str:
+    """The sha256 a committed policy file of these parameters has."""
+    return hashlib.sha256(_params_blob(params)).hexdigest()
+
+
 def save_policy(path: str, params, info: dict) -> str:
     """Write actor params (msgpack) and a JSON side-car; returns the params' sha256."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    blob = flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
+    blob = _params_blob(params)
     tmp = path + ".tmp"
     with open(tmp, "wb") as f:
         f.write(blob)
@@ -428,7 +437,7 @@ def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return, secon
     if out_dir is None:
         return
     os.makedirs(out_dir, exist_ok=True)
-    blob = flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
+    blob = _params_blob(params)
     tmp = os.path.join(out_dir, f".snapshot_{steps:08d}.tmp")
     with open(tmp, "wb") as f:
         f.write(blob)
