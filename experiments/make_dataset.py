@@ -135,12 +135,19 @@ def train_behavior(args) -> None:
                                   max_seconds=args.max_seconds, stop_at_return=stop_at).validate()
     backend = resolve_backend(args.backend)
     out_dir = os.path.join(str(dataset_path("x").parent.parent), "behavior", cfg.env)
-    trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
-    run = trainer(cfg, out_dir=out_dir)
+    if args.from_snapshots:
+        # No training: the run this config describes, read back from the snapshots a (longer or
+        # killed) run of the same seed wrote, cut where this config's stop rule fires.
+        run = generate.load_snapshot_run(cfg, out_dir)
+        print(f"{cfg.env}: {len(run.snapshots) - 1} snapshots read from {out_dir}, up to {run.snapshots[-1][0]} env steps")
+    else:
+        trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
+        run = trainer(cfg, out_dir=out_dir)
     idx = generate.choose_levels(run)
     env = cfg.env
     info_common = {"env": env, "hidden": list(cfg.hidden), "behavior_config": dataclasses.asdict(cfg),
                    "train_seconds": round(run.seconds, 1), "train_backend": backend,
+                   "levels_from_snapshots": bool(args.from_snapshots),
                    "device": jax.devices()[0].device_kind}
     for level, i in zip(ROLLOUT_KINDS, idx):
         steps, params, ret = run.snapshots[i]
@@ -171,10 +178,13 @@ def train_behavior(args) -> None:
                               "reference_returns": refs})
     if args.write_datasets:
         medium_steps = run.snapshots[idx[1]][0]
-        replay = generate.replay_until(run.buffer, medium_steps, cfg.num_envs)
-        card = generate.write_dataset(f"{env}-medium-replay", replay, {
-            "recipe": "every transition of the behavior run until the medium snapshot", "seed": cfg.seed,
-            "behavior_config": dataclasses.asdict(cfg), "until_env_steps": medium_steps, "backend": backend})
+        if run.buffer is None:  # --from-snapshots: the buffer is gone, re-run to the medium snapshot
+            card = rebuild_medium_replay(env)
+        else:
+            replay = generate.replay_until(run.buffer, medium_steps, cfg.num_envs)
+            card = generate.write_dataset(f"{env}-medium-replay", replay, {
+                "recipe": "every transition of the behavior run until the medium snapshot", "seed": cfg.seed,
+                "behavior_config": dataclasses.asdict(cfg), "until_env_steps": medium_steps, "backend": backend})
         print(f"{env}-medium-replay: {card['transitions']} transitions, normalized {card['normalized_mean']:.1f}")
         for kind in ("random", "medium", "expert", "medium-expert"):
             card = make_named(f"{env}-{kind}", transitions=args.transitions, backend=backend)
@@ -196,6 +206,9 @@ def main(argv=None):
     p.add_argument("--reference-episodes", type=int, default=20, help="episodes per reference return (gym)")
     p.add_argument("--reference-backend", default="auto", choices=("auto", "mjx", "gym"),
                    help="simulator of the reference returns (default: the training backend; gym skips an MJX compile)")
+    p.add_argument("--from-snapshots", action="store_true",
+                   help="with --train-behavior: do not train; pick the levels from the snapshots an earlier run of "
+                        "the same config and seed left in $CAC_DATA/behavior/ENV, cut by this config's stop rule")
     p.add_argument("--write-datasets", action="store_true", help="with --train-behavior: write all five datasets")
     p.add_argument("--transitions", type=int, default=1_000_000)
     p.add_argument("--streams", type=int, default=None, help="parallel rollout streams (default 1000 mjx / 10 gym)")

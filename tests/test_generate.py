@@ -83,3 +83,26 @@ def test_medium_replay_rebuild_repeats_the_run_and_checks_the_medium_hash(tmp_pa
     generate.save_policy(generate.policy_path("hopper", "medium"), run.snapshots[3][1], {**info, "env_steps": 200})
     with pytest.raises(ValueError, match="did not repeat"):
         make_dataset.rebuild_medium_replay("hopper", path=tmp_path / "bad.hdf5")
+
+
+def test_snapshot_run_is_cut_where_the_stop_rule_fires(tmp_path):
+    """Read back from a snapshot directory (with an older run appended before it), the run stops at
+    the first snapshot the config's stop rule accepts, as the training loop would have."""
+    import dataclasses
+
+    out = str(tmp_path)
+    generate.save_snapshot(out, 0, {"w": np.zeros(2)}, None, 0.0)
+    generate.save_snapshot(out, 10, {"w": np.full(2, -1.0)}, 999.0, 1.0)  # an older run, overwritten below
+    curve = [(0, None, 0.0), (10, 100.0, 5.0), (20, 250.0, 11.0), (30, 420.0, 16.0), (40, 380.0, 22.0), (50, 500.0, 27.0)]
+    for steps, ret, sec in curve:
+        generate.save_snapshot(out, steps, {"w": np.full(2, float(steps))}, ret, sec)
+    cfg = generate.BehaviorConfig(env="hopper", num_envs=2, env_steps=50, start_steps=10, snapshot_every=10)
+    run = generate.load_snapshot_run(dataclasses.replace(cfg, stop_at_return=400.0), out)
+    assert [s for s, _, _ in run.snapshots] == [0, 10, 20, 30] and run.seconds == 16.0
+    np.testing.assert_array_equal(run.snapshots[-1][1]["w"], [30.0, 30.0])
+    assert run.buffer is None
+    run = generate.load_snapshot_run(dataclasses.replace(cfg, max_seconds=20.0), out)
+    assert run.snapshots[-1][0] == 40  # the first snapshot taken after 20 s
+    assert generate.load_snapshot_run(cfg, out).snapshots[-1][0] == 50
+    with pytest.raises(FileNotFoundError, match="curve.csv"):
+        generate.load_snapshot_run(cfg, str(tmp_path / "none"))

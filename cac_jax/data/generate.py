@@ -418,17 +418,49 @@ def concat_arrays(*parts: dict) -> dict:
 
 
 
-# --- behavior training on the CPU (Gymnasium, C MuJoCo) ------------------------------------------
+# --- snapshots and the stop rule -----------------------------------------------------------------
 
 
-def _should_stop(cfg: BehaviorConfig, start: float, steps_done: int, eval_return: float) -> bool:
-    if cfg.max_seconds is not None and time.time() - start > cfg.max_seconds:
+def load_snapshot_run(cfg: BehaviorConfig, out_dir: str) -> BehaviorRun:
+    """The BehaviorRun that `cfg` would have produced, read back from a (possibly longer, or killed)
+    run's snapshot directory: snapshots in order until cfg's stop rule (stop_at_return, max_seconds
+    on the recorded wall seconds, env_steps) fires, exactly where the training loop would have
+    stopped. Valid because a seeded run's prefix does not depend on where it stops. No buffer."""
+    path = os.path.join(out_dir, "curve.csv")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no snapshot curve (train with --train-behavior first)")
+    with open(path) as f:
+        rows = [line.strip().split(",") for line in f if line.strip()]
+    starts = [i for i, r in enumerate(rows) if int(r[0]) == 0]
+    rows = rows[starts[-1]:] if starts else rows  # the latest run in an appended curve
+    snapshots, seconds = [], 0.0
+    for r in rows:
+        steps, ret = int(r[0]), (float(r[1]) if r[1] else None)
+        if steps > cfg.env_steps:
+            break
+        seconds = float(r[2]) if len(r) > 2 else float("nan")
+        with open(os.path.join(out_dir, f"snapshot_{steps:08d}.msgpack"), "rb") as f:
+            params = flax.serialization.msgpack_restore(f.read())
+        snapshots.append((steps, params, ret))
+        if steps and _stop_rule(cfg, seconds, steps, ret):
+            break
+    if len(snapshots) < 3:
+        raise ValueError(f"{out_dir}: {len(snapshots)} snapshot(s) before the stop rule; need at least 3")
+    return BehaviorRun(snapshots, None, cfg, seconds)
+
+
+def _stop_rule(cfg: BehaviorConfig, seconds: float, steps_done: int, eval_return: float) -> bool:
+    if cfg.max_seconds is not None and seconds > cfg.max_seconds:
         print(f"stopping at {steps_done} env steps: max_seconds {cfg.max_seconds} reached")
         return True
     if cfg.stop_at_return is not None and eval_return >= cfg.stop_at_return:
         print(f"stopping at {steps_done} env steps: evaluated return {eval_return:.0f} >= {cfg.stop_at_return}")
         return True
     return False
+
+
+def _should_stop(cfg: BehaviorConfig, start: float, steps_done: int, eval_return: float) -> bool:
+    return _stop_rule(cfg, time.time() - start, steps_done, eval_return)
 
 
 def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return, seconds: float = 0.0) -> None:
@@ -444,6 +476,9 @@ def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return, secon
     os.replace(tmp, os.path.join(out_dir, f"snapshot_{steps:08d}.msgpack"))
     with open(os.path.join(out_dir, "curve.csv"), "a") as f:
         f.write(f"{steps},{'' if eval_return is None else f'{eval_return:.3f}'},{seconds:.1f}\n")
+
+
+# --- behavior training on the CPU (Gymnasium, C MuJoCo) ------------------------------------------
 
 
 def partial_jit_donate(fn):
