@@ -250,6 +250,14 @@ def _plt():
     return plt
 
 
+def save_figure(plt, fig, path: str) -> None:
+    """tight_layout, write `path` (its folder made if needed) at 110 dpi, close the figure."""
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_mean_band(ax, rows, field, label):
     """Mean across seeds with a ±1 std band. Returns False if `field` is absent."""
     stats = interval_stats(rows, field)
@@ -282,10 +290,7 @@ def plot_figure1(curves: Mapping[str, Sequence[Mapping]], path: str,
         ax.set_title(title)
         ax.set_xlabel("update step")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, path)
     return drawn
 
 
@@ -303,10 +308,7 @@ def plot_curves(curves: Mapping[str, Sequence[Mapping]], field: str, title: str,
     ax.set_ylabel(ylabel or field)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, path)
     return True
 
 
@@ -326,10 +328,7 @@ def plot_heatmap(values: np.ndarray, row_labels, col_labels, title: str, path: s
     ax.set_ylabel(ylabel)
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax)
-    fig.tight_layout()
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(plt, fig, path)
 
 
 def load_json(path: str) -> Optional[dict]:
