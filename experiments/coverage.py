@@ -49,6 +49,7 @@ import numpy as np
 from scipy import stats
 
 from cac_jax import conformal, groups as grp
+from experiments import report
 
 DEFAULT_Z = 4.0  # Monte Carlo tolerance in standard errors
 DEFAULT_P_MIN = 1e-3  # goodness-of-fit p-values below this reject
@@ -908,16 +909,7 @@ def main(argv=None):
 
 def _update_md(path, tag, text, title="Coverage verification"):
     """Replace this tag's section of the shared Markdown file (other tags' sections are kept)."""
-    begin, end = f"<!-- coverage:{tag} -->", f"<!-- /coverage:{tag} -->"
-    old = open(path).read() if os.path.exists(path) else f"# {title}\n\n"
-    block = f"{begin}\n{text}\n{end}\n"
-    if begin in old and end in old:
-        new = old[:old.index(begin)] + block + old[old.index(end) + len(end) + 1:]
-    else:
-        new = old + ("\n" if not old.endswith("\n") else "") + block
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    with open(path, "w") as f:
-        f.write(new)
+    report.update_md_section(path, "coverage", tag, text, title)
 
 
 if __name__ == "__main__":

@@ -331,6 +331,22 @@ def plot_heatmap(values: np.ndarray, row_labels, col_labels, title: str, path: s
     save_figure(plt, fig, path)
 
 
+def update_md_section(path: str, kind: str, tag: str, text: str, title: str) -> None:
+    """Replace the `<!-- kind:tag -->` ... `<!-- /kind:tag -->` section of a shared Markdown file
+    with `text` (other sections are kept; a missing section is appended, a missing file starts
+    with `# title`)."""
+    begin, end = f"<!-- {kind}:{tag} -->", f"<!-- /{kind}:{tag} -->"
+    old = open(path).read() if os.path.exists(path) else f"# {title}\n\n"
+    block = f"{begin}\n{text}\n{end}\n"
+    if begin in old and end in old:
+        new = old[:old.index(begin)] + block + old[old.index(end) + len(end) + 1:]
+    else:
+        new = old + ("\n" if not old.endswith("\n") else "") + block
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w") as f:
+        f.write(new)
+
+
 def load_json(path: str) -> Optional[dict]:
     if not os.path.exists(path):
         return None

@@ -50,11 +50,13 @@ class RunSpec(NamedTuple):
     run_dir: str
     extra: tuple = ()           # further flags of experiments.train
     variant: str = ""           # label in tables ("", "value_scaling=False", ...)
+    eval_every: Optional[int] = None  # updates between evaluations (default: 20 per run, at least 1000)
 
     def argv(self, opts) -> list[str]:
+        eval_every = self.eval_every or max(1000, self.steps // 20)
         cmd = [sys.executable, "-m", "experiments.train", "--env", self.env, "--algo", self.algo,
                "--seeds", str(opts.seeds), "--steps", str(self.steps), "--eval-episodes", str(opts.eval_episodes),
-               "--eval-backend", opts.eval_backend, "--eval-every", str(max(1000, self.steps // 20)),
+               "--eval-backend", opts.eval_backend, "--eval-every", str(eval_every),
                "--run-dir", self.run_dir, "--resume"]
         return cmd + list(self.extra) + list(opts.train_args or [])
 
