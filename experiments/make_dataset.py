@@ -103,19 +103,30 @@ def rebuild_medium_replay(env: str, path=None) -> dict:
     cfg = generate.BehaviorConfig(**cfg_fields).validate()
     print(f"{env}-medium-replay: re-running the {backend} behavior run (seed {cfg.seed}) to {until} env steps",
           flush=True)
-    trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
     start = time.time()
-    run = trainer(cfg, out_dir=None)
+    run = behavior_trainer(backend)(cfg, out_dir=None)
     final_sha = generate.params_sha256(run.snapshots[-1][1])
     if final_sha != medium_sha:
         raise ValueError(f"{env}: the re-run ended with actor parameters {final_sha[:12]}, not the committed "
                          f"medium policy's {medium_sha[:12]}: the run did not repeat (other device or versions?)")
+    return write_medium_replay(run, until, backend, path, note=" (re-run; its final actor matched the committed "
+                               "medium policy's sha256)", policy_sha256=medium_sha,
+                               seconds=round(time.time() - start, 1))
+
+
+def behavior_trainer(backend: str):
+    """generate.train_behavior (MJX) or generate.train_behavior_gym (Gymnasium)."""
+    return generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
+
+
+def write_medium_replay(run, until: int, backend: str, path=None, note: str = "", **recipe_extra) -> dict:
+    """<env>-medium-replay from a behavior run's buffer: every transition until `until` env steps."""
+    cfg = run.config
     replay = generate.replay_until(run.buffer, until, cfg.num_envs)
-    return generate.write_dataset(f"{env}-medium-replay", replay, {
-        "recipe": "every transition of the behavior run until the medium snapshot (re-run; its final "
-                  "actor matched the committed medium policy's sha256)", "seed": cfg.seed,
+    return generate.write_dataset(f"{cfg.env}-medium-replay", replay, {
+        "recipe": "every transition of the behavior run until the medium snapshot" + note, "seed": cfg.seed,
         "behavior_config": dataclasses.asdict(cfg), "until_env_steps": until, "backend": backend,
-        "policy_sha256": medium_sha, "seconds": round(time.time() - start, 1)}, path)
+        **recipe_extra}, path)
 
 
 def train_behavior(args) -> None:
@@ -141,8 +152,7 @@ def train_behavior(args) -> None:
         run = generate.load_snapshot_run(cfg, out_dir)
         print(f"{cfg.env}: {len(run.snapshots) - 1} snapshots read from {out_dir}, up to {run.snapshots[-1][0]} env steps")
     else:
-        trainer = generate.train_behavior if backend == "mjx" else generate.train_behavior_gym
-        run = trainer(cfg, out_dir=out_dir)
+        run = behavior_trainer(backend)(cfg, out_dir=out_dir)
     idx = generate.choose_levels(run)
     env = cfg.env
     info_common = {"env": env, "hidden": list(cfg.hidden), "behavior_config": dataclasses.asdict(cfg),
@@ -181,10 +191,7 @@ def train_behavior(args) -> None:
         if run.buffer is None:  # --from-snapshots: the buffer is gone, re-run to the medium snapshot
             card = rebuild_medium_replay(env)
         else:
-            replay = generate.replay_until(run.buffer, medium_steps, cfg.num_envs)
-            card = generate.write_dataset(f"{env}-medium-replay", replay, {
-                "recipe": "every transition of the behavior run until the medium snapshot", "seed": cfg.seed,
-                "behavior_config": dataclasses.asdict(cfg), "until_env_steps": medium_steps, "backend": backend})
+            card = write_medium_replay(run, medium_steps, backend)
         print(f"{env}-medium-replay: {card['transitions']} transitions, normalized {card['normalized_mean']:.1f}")
         for kind in ("random", "medium", "expert", "medium-expert"):
             card = make_named(f"{env}-{kind}", transitions=args.transitions, backend=backend)
