@@ -233,12 +233,11 @@ def test_reset_to_and_state_layout(parity):
         env.reset_to(jnp.zeros(2), jnp.zeros(9))
 
 
-def test_brax_wrappers_truncate_at_1000_and_autoreset():
-    """VmapWrapper + EpisodeWrapper(1000) + AutoResetWrapper on the (never terminating) cheetah:
-    every episode is cut at exactly step 1000 with truncation=1, then starts again from its
-    first state."""
-    env = AutoResetWrapper(EpisodeWrapper(VmapWrapper(make_env("halfcheetah")), 1000, 1))
-    batch, num_steps = 2, 1003
+def _random_action_rollout(env_name, batch, num_steps, key, extra):
+    """Brax's training wrappers (vmap, 1000-step episodes, auto-reset) around our env, uniform random
+    actions for `num_steps` steps. Returns ((qpos, obs) after reset, (done, truncation, steps, qpos,
+    extra(state)) per step), on the host."""
+    env = AutoResetWrapper(EpisodeWrapper(VmapWrapper(make_env(env_name)), 1000, 1))
 
     @jax.jit
     def run(key):
@@ -247,15 +246,24 @@ def test_brax_wrappers_truncate_at_1000_and_autoreset():
         def body(state, step_key):
             action = jax.random.uniform(step_key, (batch, env.action_size), minval=-1, maxval=1)
             state = env.step(state, action)
-            out = (state.done, state.info["truncation"], state.info["steps"],
-                   state.pipeline_state.qpos, state.obs)
-            return state, out
+            return state, (state.done, state.info["truncation"], state.info["steps"],
+                           state.pipeline_state.qpos, extra(state))
 
         first = (state.pipeline_state.qpos, state.obs)
         _, outs = jax.lax.scan(body, state, jax.random.split(key, num_steps))
         return first, outs
 
-    (qpos0, obs0), (done, trunc, steps, qpos, obs) = jax.device_get(run(jax.random.PRNGKey(3)))
+    return jax.device_get(run(key))
+
+
+def test_brax_wrappers_truncate_at_1000_and_autoreset():
+    """VmapWrapper + EpisodeWrapper(1000) + AutoResetWrapper on the (never terminating) cheetah:
+    every episode is cut at exactly step 1000 with truncation=1, then starts again from its
+    first state."""
+    batch, num_steps = 2, 1003
+    obs_of = lambda state: state.obs
+    (qpos0, obs0), (done, trunc, steps, qpos, obs) = _random_action_rollout("halfcheetah", batch, num_steps,
+                                                                           jax.random.PRNGKey(3), obs_of)
     assert done.shape == (num_steps, batch)
     np.testing.assert_array_equal(np.flatnonzero(done[:, 0]), [999])  # the 1000th step
     assert np.all(done[999] == 1) and np.all(trunc[999] == 1) and trunc.sum() == batch
@@ -269,23 +277,10 @@ def test_brax_wrappers_truncate_at_1000_and_autoreset():
 def test_brax_wrappers_terminate_and_autoreset():
     """With the hopper under random actions episodes terminate (done=1, truncation=0) and the
     auto-reset puts the first state back on the terminal step."""
-    env = AutoResetWrapper(EpisodeWrapper(VmapWrapper(make_env("hopper")), 1000, 1))
     batch, num_steps = 4, 80
-
-    @jax.jit
-    def run(key):
-        state = env.reset(jax.random.split(key, batch))
-
-        def body(state, step_key):
-            action = jax.random.uniform(step_key, (batch, env.action_size), minval=-1, maxval=1)
-            state = env.step(state, action)
-            return state, (state.done, state.info["truncation"], state.info["steps"],
-                           state.pipeline_state.qpos, state.metrics["reward_survive"])
-
-        _, outs = jax.lax.scan(body, state, jax.random.split(key, num_steps))
-        return state.pipeline_state.qpos, outs
-
-    qpos0, (done, trunc, steps, qpos, survive) = jax.device_get(run(jax.random.PRNGKey(0)))
+    survive_of = lambda state: state.metrics["reward_survive"]
+    (qpos0, _), (done, trunc, steps, qpos, survive) = _random_action_rollout("hopper", batch, num_steps,
+                                                                            jax.random.PRNGKey(0), survive_of)
     assert done.sum() >= batch  # random actions topple the hopper within 80 steps
     assert trunc.sum() == 0
     t, i = np.nonzero(done)
