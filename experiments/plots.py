@@ -10,6 +10,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from cac_jax.io import atomic_open  # noqa: E402
+
 
 def read_csv(path):
     with open(path, newline="") as f:
@@ -42,7 +44,8 @@ def plot_field(rows, field, title, path, ylabel=None):
         ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_open(path, "wb") as f:  # a plot being rewritten is never seen half-drawn
+        fig.savefig(f, dpi=110, format=os.path.splitext(path)[1].lstrip(".") or "png")
     plt.close(fig)
     return True
 
