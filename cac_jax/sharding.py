@@ -23,11 +23,11 @@ combination. Two ways for a traced value to reach the computation:
 * learning rates live in the optimiser state (`cac_jax.agents.common.adam` wraps Adam in
   `optax.inject_hyperparams`), so `override_learning_rates` writes them into
   `state.<field>.opt_state.hyperparams["learning_rate"]` right after `init`;
-* Conformal SAC's miscoverage `alpha` is read by `csac.calibration_step` from its config and only
-  passed to `conformal.conformal_quantile`, which accepts a traced alpha; `csac_grid_agent` swaps in
-  a calibrate that uses a copy of the config holding the traced value.
-`make_csac_grid_train` puts both together (seeds x {actor_lr, critic_lr, value_lr, entropy_lr,
-alpha}); `check_csac_grid` validates the values before compiling.
+* numeric config fields an agent only uses in arithmetic (Conformal SAC's miscoverage `alpha`, which
+  only reaches `conformal.conformal_quantile` and its traced path; `alpha_q`; csac-lcb's `bc_weight`
+  ...; `TRACEABLE_FIELDS`) go into a copy of the config, and the agent is rebuilt from it.
+`make_agent_grid_train(name, ...)` puts both together for any registered agent (seeds x
+`sweepable_fields(name)`); `check_grid` validates every row before compiling.
 
 Multi-host (several machines, each with its local GPUs). Call `jax.distributed.initialize()` at
 the top of the same script on every host, before any other JAX call. Then `jax.devices()` lists
@@ -302,66 +302,109 @@ def make_grid_train(build_agent: Callable[[dict], Agent], train_config) -> Calla
     return train
 
 
-# --- Conformal SAC grids --------------------------------------------------------------------
+# --- hyperparameter grids of registered agents ------------------------------------------------
 
-CSAC_LR_FIELDS = {"actor_lr": "actor", "critic_lr": "critic", "value_lr": "value", "entropy_lr": "entropy"}
-CSAC_GRID_FIELDS = tuple(CSAC_LR_FIELDS) + ("alpha",)
+# config field -> the state field whose optimiser it steers
+LR_FIELDS = {"actor_lr": "actor", "critic_lr": "critic", "value_lr": "value", "entropy_lr": "entropy"}
+# Numeric config fields each agent uses only arithmetically (or hands to `conformal_quantile`, whose
+# traced-alpha path computes the static rank), so a traced per-run value is safe.
+TRACEABLE_FIELDS = {
+    "csac": ("alpha", "alpha_q", "value_scale_min", "scale_eps"),
+    "csac-lcb": ("alpha", "bc_weight", "score_eps", "init_q_hat", "q_hat_max"),
+}
 
 
-def csac_grid_agent(config, obs_dim: int, act_dim: int) -> Callable[[dict], Agent]:
-    """build_agent(hparams) for Conformal SAC; hparams keys from `CSAC_GRID_FIELDS`.
+def sweepable_fields(name: str) -> tuple:
+    """Config fields of agent `name` that a grid can vary inside one program."""
+    return tuple(LR_FIELDS) + TRACEABLE_FIELDS.get(name, ())
 
-    *_lr: written into the optimiser state after init (`override_learning_rates`).
-    alpha: the conformal miscoverage; calibration uses a copy of `config` whose `alpha` is the
-    traced value (`csac.calibration_step` only hands alpha to `conformal.conformal_quantile`, whose
-    traced path computes the same rank as the static one). Fields not in hparams keep `config`'s value.
+
+def grid_agent(name: str, config, obs_dim: int, act_dim: int) -> Callable[[dict], Agent]:
+    """build_agent(hparams) for the registered agent `name`; hparams keys from `sweepable_fields`.
+
+    *_lr: written into the optimiser state after init (`override_learning_rates`). Every other
+    field: a copy of `config` holding the traced value, and the agent built from it without the
+    config checks (`check_grid` runs them on concrete values first). Fields not in hparams keep
+    `config`'s value, so a run whose values equal `config`'s is the plain run.
     """
     import dataclasses
+    import importlib
 
-    from cac_jax.agents import csac
+    from cac_jax import agents
 
-    config = (config or csac.CSACConfig()).validate()
-    nets = csac.make_networks(config, obs_dim, act_dim)
+    config = (config or agents.get_config(name)).validate()
+    module = importlib.import_module(f"cac_jax.agents.{agents.ALGORITHMS[name]}")
+    allowed = sweepable_fields(name)
 
     def build(hparams: dict) -> Agent:
-        unknown = sorted(set(hparams) - set(CSAC_GRID_FIELDS))
+        unknown = sorted(set(hparams) - set(allowed))
         if unknown:
-            raise ValueError(f"csac grid cannot sweep {unknown}; sweepable: {list(CSAC_GRID_FIELDS)}")
-        agent = csac.make(config, obs_dim, act_dim)
-        agent = override_learning_rates(
-            agent, {CSAC_LR_FIELDS[name]: hparams[name] for name in CSAC_LR_FIELDS if name in hparams})
-        if "alpha" in hparams:
-            run_config = dataclasses.replace(config, alpha=hparams["alpha"])  # no validate(): traced
-            agent = agent._replace(
-                calibrate=lambda state, calib, key: csac.calibration_step(run_config, nets, state, calib, key))
-        return agent
+            raise ValueError(f"{name} grid cannot sweep {unknown}; sweepable: {list(allowed)}")
+        traced = {k: v for k, v in hparams.items() if k not in LR_FIELDS}
+        run_config = dataclasses.replace(config, **traced) if traced else config
+        # only agents with traceable fields take validate=False (and only they get here with some)
+        agent = module.make(run_config, obs_dim, act_dim, **({"validate": False} if traced else {}))
+        return override_learning_rates(
+            agent, {LR_FIELDS[k]: v for k, v in hparams.items() if k in LR_FIELDS})
 
     return build
 
 
-def make_csac_grid_train(config, train_config, obs_dim: int, act_dim: int) -> Callable:
-    """train(key, data, hparams) for Conformal SAC grids: seeds x {actor_lr, critic_lr, value_lr,
-    entropy_lr, alpha}. Use with `make_sweep(train, R)(keys, data, grid(...))`; call
-    `check_csac_grid` first (the values are traced inside, so they are not checked there)."""
-    return make_grid_train(csac_grid_agent(config, obs_dim, act_dim), train_config)
+def make_agent_grid_train(name: str, config, train_config, obs_dim: int, act_dim: int) -> Callable:
+    """train(key, data, hparams) for grids of agent `name` (seeds x `sweepable_fields(name)`). Use
+    with `make_sweep(train, R)(keys, data, grid(...))`; call `check_grid` first."""
+    return make_grid_train(grid_agent(name, config, obs_dim, act_dim), train_config)
 
 
-def check_csac_grid(hparams: Mapping[str, object], calib_size: int):
-    """Raise ValueError (naming the field) for values a run cannot use: learning rates must be
-    positive and finite, alpha in (0, 1) with a finite conformal quantile on `calib_size` rows."""
-    for name, values in hparams.items():
-        values = np.asarray(values, np.float64)
-        if name in CSAC_LR_FIELDS and not (np.all(np.isfinite(values)) and np.all(values > 0)):
-            raise ValueError(f"grid field {name!r} must be positive and finite, got {values.tolist()}")
-        if name == "alpha":
+def check_grid(name: str, config, hparams: Mapping[str, object], calib_size: int):
+    """Raise ValueError (naming the field) for values a run cannot use, before compiling: learning
+    rates must be positive and finite; every other row must pass the agent's own config checks, and
+    alpha must leave a finite conformal quantile on `calib_size` rows."""
+    import dataclasses
+
+    from cac_jax import agents
+
+    config = config or agents.get_config(name)
+    unknown = sorted(set(hparams) - set(sweepable_fields(name)))
+    if unknown:
+        raise ValueError(f"{name} grid cannot sweep {unknown}; sweepable: {list(sweepable_fields(name))}")
+    columns = {k: np.asarray(v, np.float64).reshape(-1) for k, v in hparams.items()}
+    for field, values in columns.items():
+        if field in LR_FIELDS and not (np.all(np.isfinite(values)) and np.all(values > 0)):
+            raise ValueError(f"grid field {field!r} must be positive and finite, got {values.tolist()}")
+        if field == "alpha":
             if not np.all((values > 0) & (values < 1)):
                 raise ValueError(f"grid field 'alpha' must lie in (0, 1), got {values.tolist()}")
             needed = conformal.min_calibration_size(float(values.min()))
             if calib_size < needed:
                 raise ValueError(f"calibration split has {calib_size} transitions; grid field 'alpha' down to "
                                  f"{values.min()} needs at least {needed}")
+    traced = [k for k in columns if k not in LR_FIELDS]
+    for row in range(_num_rows(dict(columns)) if columns else 0):
+        values = {k: float(columns[k][row]) for k in traced}
+        try:
+            dataclasses.replace(config, **values).validate()
+        except ValueError as err:
+            raise ValueError(f"grid row {row} ({values}): {err}") from None
+
+
+# The Conformal SAC names (Algorithm 1), kept for callers of the first grid API.
+CSAC_GRID_FIELDS = sweepable_fields("csac")
+
+
+def csac_grid_agent(config, obs_dim: int, act_dim: int) -> Callable[[dict], Agent]:
+    return grid_agent("csac", config, obs_dim, act_dim)
+
+
+def make_csac_grid_train(config, train_config, obs_dim: int, act_dim: int) -> Callable:
+    return make_agent_grid_train("csac", config, train_config, obs_dim, act_dim)
+
+
+def check_csac_grid(hparams: Mapping[str, object], calib_size: int, config=None):
+    check_grid("csac", config, hparams, calib_size)
 
 
 __all__ = ["RUN_AXIS", "run_mesh", "padded_size", "seed_keys", "grid", "Sweep", "make_sweep",
-           "set_learning_rate", "override_learning_rates", "make_grid_train", "CSAC_GRID_FIELDS",
+           "set_learning_rate", "override_learning_rates", "make_grid_train", "LR_FIELDS",
+           "sweepable_fields", "grid_agent", "make_agent_grid_train", "check_grid", "CSAC_GRID_FIELDS",
            "csac_grid_agent", "make_csac_grid_train", "check_csac_grid"]

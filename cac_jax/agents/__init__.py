@@ -13,6 +13,8 @@ import importlib
 ALGORITHMS = {
     "csac": "csac",
     "csac-group": "csac_group",
+    # ensemble critics, normalised conformal scores, calibrated lower bound in actor and target
+    "csac-lcb": "csac_lcb",
     "sac": "sac",
     "cql-untuned": "cql",
     "cql-tuned": "cql",

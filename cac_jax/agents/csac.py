@@ -187,7 +187,9 @@ def value_update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transitio
         return jnp.mean((v - y_scaled) ** 2), v
 
     value, loss, v = common.gradient_step(opt, state.value, loss_fn)
+    scale = jnp.clip(1.0 - q_tilde, cfg.value_scale_min, 1.0) if cfg.value_scaling else jnp.ones(())
     return state._replace(value=value), {"value_loss": loss, "v_mean": jnp.mean(v), "q_tilde": q_tilde,
+                                         "value_scale": scale,
                                          "y_v_mean": jnp.mean(y_v), "y_v_scaled_mean": jnp.mean(y_scaled)}
 
 
@@ -227,10 +229,14 @@ def policy(nets: Nets, params, obs, key=None):
     return networks.sample_tanh_gaussian(key, mean, log_std)[0]
 
 
-def make(config: Optional[CSACConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
+def make(config: Optional[CSACConfig] = None, obs_dim: int = None, act_dim: int = None,
+         validate: bool = True) -> Agent:
     """Conformal SAC as an `Agent`: init(key), update(state, batch, key), calibrate(state, calib, key),
-    policy(params, obs, key=None)."""
-    cfg = (config or CSACConfig()).validate()
+    policy(params, obs, key=None). validate=False skips the config checks (a grid whose numeric
+    fields are traced; `cac_jax.sharding.check_grid` checks the concrete values first)."""
+    cfg = config or CSACConfig()
+    if validate:
+        cfg = cfg.validate()
     nets = make_networks(cfg, obs_dim, act_dim)
     return Agent(
         name="csac", config=cfg, obs_dim=obs_dim, act_dim=act_dim,

@@ -123,14 +123,16 @@ def actor_update(cfg, nets: Nets, state, batch: Transition, key):
         mean, log_std = nets.actor.apply(params, batch.observations)
         action, log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
         q = nets.critic.apply(state.critic.params, batch.observations, action)
-        return jnp.mean(eta * log_prob - jnp.min(q, axis=0)), log_prob
+        # diagnostics: the critic's value at the policy's actions and how far those are from the data's
+        return jnp.mean(eta * log_prob - jnp.min(q, axis=0)), (log_prob, {
+            "q_policy": jnp.mean(q[0]), "action_gap": jnp.mean(jnp.abs(jnp.tanh(mean) - batch.actions))})
 
-    actor, loss, log_prob = common.gradient_step(opts["actor"], state.actor, loss_fn)
+    actor, loss, (log_prob, aux) = common.gradient_step(opts["actor"], state.actor, loss_fn)
     target_entropy = -float(batch.actions.shape[-1]) if cfg.target_entropy is None else cfg.target_entropy
     entropy, ent_loss = common.update_entropy(opts["entropy"], state.entropy, log_prob, target_entropy,
                                               cfg.autotune_entropy)
     return state._replace(actor=actor, entropy=entropy), {
-        "actor_loss": loss, "entropy": -jnp.mean(log_prob), "entropy_loss": ent_loss, "eta": eta}
+        "actor_loss": loss, "entropy": -jnp.mean(log_prob), "entropy_loss": ent_loss, "eta": eta, **aux}
 
 
 def target_update(cfg, state):

@@ -1,0 +1,296 @@
+"""Conformal SAC with a calibrated lower confidence bound whose width depends on (s, a).
+
+Why a new agent. Algorithm 1's threshold q_alpha is one number for every (s, a): subtracting it
+from Q leaves argmax_a Q(s, a) unchanged, so the actor is exactly offline SAC's and nothing keeps it
+away from actions the data never shows (measured: ~1 D4RL point on hopper-medium). Pessimism that
+helps offline must be larger where the critic is less certain. This agent gets that width from an
+ensemble and its *scale* from split-conformal calibration:
+
+* N critics Q_1..Q_N (one vmapped network, parameters stacked on a leading [N] axis), each trained
+  on the same targets; mean m(s, a) and spread sigma(s, a) (population std over the N members).
+* Normalised nonconformity scores on the held-out calibration split (never trained on):
+      score_i = |m(s_i, a_i) - y_i| / (sigma(s_i, a_i) + score_eps)
+  with y_i the one-step target below; q_hat = the exact split-conformal quantile at miscoverage
+  `alpha` (`cac_jax.conformal.conformal_quantile`). Then [m - q_hat sigma, m + q_hat sigma] covers
+  a fresh held-out target with probability in [1 - alpha, 1 - alpha + 1/(n + 1)) (Theorem 1 with a
+  locally weighted score; the guarantee needs nothing about the ensemble being right).
+* The lower end L(s, a) = m(s, a) - q_hat sigma(s, a) is what the agent acts on (Theorem 3's pi_L
+  made practical): the actor maximises L at its own actions and the critic target bootstraps
+  from L at a' ~ pi(.|s'):  y = r + gamma (1 - d) L_target(s', a'), L_target from the Polyak target
+  ensemble. The pessimism coefficient q_hat is thereby calibrated to a coverage level instead of
+  hand-tuned per dataset (SAC-N's min over N members, EDAC's ensemble size).
+
+Optional behaviour-cloning anchor (`bc_weight`, off by default): + bc_weight * mean ||tanh(mu(s)) -
+a_data||^2 in the actor loss, for comparison with TD3+BC-style regularisation.
+
+The actor's L is divided by its batch mean |L| (no gradient), as TD3+BC does with Q, so the loss has
+the same scale on every dataset and the temperature eta (auto-tuned to entropy -act_dim) and
+`bc_weight` mean the same everywhere. There is no entropy term in the critic backup (CQL-tuned's
+choice): the target then never mixes the normalised actor scale with raw returns.
+
+Every piece is a pure function: `critic_target`, `critic_update`, `actor_update`, `target_update`,
+`calibration_step`, composed by `update`; `interval` gives [L, U] for any (s, a).
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple, Optional
+
+import jax
+import jax.numpy as jnp
+
+from cac_jax import conformal, networks
+from cac_jax.agents import common
+from cac_jax.agents.common import TrainState
+from cac_jax.types import Agent, Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class CSACLCBConfig:
+    """Hyperparameters. Shared with Conformal SAC (Table 4): gamma, critic_lr, tau, hidden widths,
+    log-std clamp, batch size (in the trainer), alpha = conformal miscoverage (1 - alpha coverage).
+
+    num_critics: ensemble size N (>= 2; the spread needs two members).
+    critic_layer_norm: LayerNorm after each hidden layer of the critics (keeps Q bounded off the data).
+    actor_lr: the actor's Adam step (3e-4: the normalised actor loss is O(1), see the module docstring).
+    score_eps: eps in |m - y| / (sigma + eps), in the units of Q (rewards as the dataset gives them).
+    init_q_hat: the coefficient used before the first calibration.
+    q_hat_max: optional cap on the calibrated coefficient (None = none).
+    calib_batch: held-out rows scored per calibration, drawn without replacement (None = all).
+    bc_weight: weight of the optional behaviour-cloning term in the actor loss.
+    init_entropy / autotune_entropy / target_entropy / entropy_lr: SAC's temperature eta
+        (target_entropy None = -act_dim).
+    normalize_states: the driver standardises observations with training-split statistics.
+    """
+
+    gamma: float = 0.99
+    critic_lr: float = 3e-4
+    actor_lr: float = 3e-4
+    entropy_lr: float = 3e-4
+    tau: float = 0.005
+    hidden: tuple = (256, 256)
+    critic_hidden: tuple = (256, 256)
+    num_critics: int = 10
+    critic_layer_norm: bool = True
+    log_std_min: float = -10.0
+    log_std_max: float = 2.0
+    alpha: float = 0.1
+    score_eps: float = 1e-3
+    init_q_hat: float = 1.0
+    q_hat_max: Optional[float] = None
+    calib_batch: Optional[int] = 10_000
+    bc_weight: float = 0.0
+    init_entropy: float = 1.0
+    autotune_entropy: bool = True
+    target_entropy: Optional[float] = None
+    normalize_states: bool = True
+
+    def validate(self):
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"csac-lcb config field 'alpha' must lie in (0, 1), got {self.alpha}")
+        if not isinstance(self.num_critics, int) or self.num_critics < 2:
+            raise ValueError(f"csac-lcb config field 'num_critics' must be an integer >= 2, got {self.num_critics!r}")
+        if not self.score_eps > 0.0:
+            raise ValueError(f"csac-lcb config field 'score_eps' must be positive, got {self.score_eps}")
+        if self.bc_weight < 0.0:
+            raise ValueError(f"csac-lcb config field 'bc_weight' must be >= 0, got {self.bc_weight}")
+        if self.q_hat_max is not None and not self.q_hat_max > 0.0:
+            raise ValueError(f"csac-lcb config field 'q_hat_max' must be positive or None, got {self.q_hat_max}")
+        if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.alpha):
+            raise ValueError(f"csac-lcb config field 'calib_batch'={self.calib_batch} is too small for a finite "
+                             f"conformal quantile at alpha={self.alpha} (needs >= "
+                             f"{conformal.min_calibration_size(self.alpha)})")
+        common.check_gamma_tau("csac-lcb", self)
+        return self
+
+
+class LCBState(NamedTuple):
+    actor: TrainState
+    critic: TrainState  # N critics, parameters stacked on a leading axis of size num_critics
+    critic_target: object
+    entropy: TrainState
+    q_hat: jax.Array  # calibrated width coefficient (init_q_hat before the first calibration)
+    step: jax.Array
+
+
+class Nets(NamedTuple):
+    actor: networks.Network
+    critic: networks.Network
+
+
+def optimisers(cfg: CSACLCBConfig):
+    return dict(actor=common.adam(cfg.actor_lr), critic=common.adam(cfg.critic_lr),
+                entropy=common.adam(cfg.entropy_lr))
+
+
+def make_networks(cfg: CSACLCBConfig, obs_dim: int, act_dim: int) -> Nets:
+    return Nets(networks.make_gaussian_actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max),
+                networks.make_q_ensemble(obs_dim, act_dim, cfg.critic_hidden, num=cfg.num_critics,
+                                         layer_norm=cfg.critic_layer_norm))
+
+
+def init_state(cfg: CSACLCBConfig, nets: Nets, key) -> LCBState:
+    opts = optimisers(cfg)
+    actor_key, critic_key = jax.random.split(key)
+    critic_params = nets.critic.init(critic_key)
+    return LCBState(actor=common.create(opts["actor"], nets.actor.init(actor_key)),
+                    critic=common.create(opts["critic"], critic_params),
+                    critic_target=critic_params,
+                    entropy=common.create(opts["entropy"], common.init_log_alpha(cfg.init_entropy)),
+                    q_hat=jnp.asarray(cfg.init_q_hat, jnp.float32),
+                    step=jnp.zeros((), jnp.int32))
+
+
+# --- the interval ------------------------------------------------------------------------------
+
+
+def ensemble_mean_std(q):
+    """q [N, B] -> (mean [B], population std [B]) over the ensemble axis."""
+    return jnp.mean(q, axis=0), jnp.std(q, axis=0)
+
+
+def normalized_scores(q_mean, q_std, targets, eps: float):
+    """|q_mean - targets| / (q_std + eps). All [n] -> [n]."""
+    return jnp.abs(q_mean - targets) / (q_std + eps)
+
+
+def lower_bound(q_mean, q_std, q_hat):
+    """L = q_mean - q_hat * q_std. [n] -> [n]."""
+    return q_mean - q_hat * q_std
+
+
+def interval(nets: Nets, critic_params, q_hat, obs, act):
+    """The conformal interval [m - q_hat sigma, m + q_hat sigma] at (obs [n, O], act [n, A]) -> ([n], [n])."""
+    mean, std = ensemble_mean_std(nets.critic.apply(critic_params, obs, act))
+    return mean - q_hat * std, mean + q_hat * std
+
+
+# --- updates -----------------------------------------------------------------------------------
+
+
+def critic_target(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, key):
+    """y = r + gamma (1 - d) L_target(s', a'), a' ~ pi(.|s'), L_target = lower bound of the target
+    ensemble with the current q_hat. [B], no gradient."""
+    mean, log_std = nets.actor.apply(state.actor.params, batch.next_observations)
+    next_action, _ = networks.sample_tanh_gaussian(key, mean, log_std)
+    q_next = nets.critic.apply(state.critic_target, batch.next_observations, next_action)
+    next_lower = lower_bound(*ensemble_mean_std(q_next), state.q_hat)
+    return jax.lax.stop_gradient(batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_lower)
+
+
+def critic_update(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, key):
+    """Every member regresses on the shared target y: loss = sum_i mean_b (Q_i(s, a) - y)^2."""
+    y = critic_target(cfg, nets, state, batch, key)
+
+    def loss_fn(params):
+        q = nets.critic.apply(params, batch.observations, batch.actions)  # [N, B]
+        loss = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
+        mean, std = ensemble_mean_std(q)
+        return loss, {"critic_loss": loss, "q_mean": jnp.mean(mean), "q_std": jnp.std(mean),
+                      "sigma_data": jnp.mean(std), "target_mean": jnp.mean(y)}
+
+    critic, _, aux = common.gradient_step(optimisers(cfg)["critic"], state.critic, loss_fn)
+    return state._replace(critic=critic), aux
+
+
+def actor_update(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, key):
+    """minimise E[eta log pi(a|s) - L(s, a) / mean|L|] (+ bc_weight ||tanh mu(s) - a_data||^2),
+    a ~ pi reparameterised; then the temperature step when autotuned."""
+    opts = optimisers(cfg)
+    eta = common.entropy_coef(state.entropy.params)
+
+    def loss_fn(params):
+        mean, log_std = nets.actor.apply(params, batch.observations)
+        action, log_prob = networks.sample_tanh_gaussian(key, mean, log_std)
+        q_mean, q_std = ensemble_mean_std(nets.critic.apply(state.critic.params, batch.observations, action))
+        lower = lower_bound(q_mean, q_std, state.q_hat)
+        scale = jax.lax.stop_gradient(jnp.mean(jnp.abs(lower))) + 1e-6
+        bc = jnp.mean(jnp.sum((jnp.tanh(mean) - batch.actions) ** 2, axis=-1))
+        loss = jnp.mean(eta * log_prob - lower / scale) + cfg.bc_weight * bc
+        return loss, (log_prob, {"q_policy": jnp.mean(q_mean), "lower_policy": jnp.mean(lower),
+                                 "sigma_policy": jnp.mean(q_std), "bc_mse": bc,
+                                 "action_gap": jnp.mean(jnp.abs(jnp.tanh(mean) - batch.actions))})
+
+    actor, loss, (log_prob, aux) = common.gradient_step(opts["actor"], state.actor, loss_fn)
+    target_entropy = -float(batch.actions.shape[-1]) if cfg.target_entropy is None else cfg.target_entropy
+    entropy, ent_loss = common.update_entropy(opts["entropy"], state.entropy, log_prob, target_entropy,
+                                              cfg.autotune_entropy)
+    return state._replace(actor=actor, entropy=entropy), {
+        "actor_loss": loss, "entropy": -jnp.mean(log_prob), "entropy_loss": ent_loss, "eta": eta, **aux}
+
+
+def target_update(cfg: CSACLCBConfig, state: LCBState):
+    return state._replace(critic_target=common.polyak(state.critic_target, state.critic.params, cfg.tau))
+
+
+def calibration_rows(calib, key, batch_size: Optional[int]):
+    """`batch_size` distinct rows of the calibration split (all when None or >= its size).
+
+    Without replacement: a subset of an exchangeable sample is exchangeable with a fresh point,
+    which sampling with replacement (duplicates) would not be."""
+    n = calib.rewards.shape[0]
+    fields = (calib.observations, calib.actions, calib.rewards, calib.next_observations, calib.terminals)
+    if batch_size is None or batch_size >= n:
+        return Transition(*fields)
+    idx = jax.random.permutation(key, n)[:batch_size]
+    return Transition(*(x[idx] for x in fields))
+
+
+def calibration_scores(cfg: CSACLCBConfig, nets: Nets, state: LCBState, calib, key):
+    """Normalised scores on held-out rows and their parts: (scores [n], |m - y| [n], sigma [n])."""
+    rows_key, target_key = jax.random.split(key)
+    rows = calibration_rows(calib, rows_key, cfg.calib_batch)
+    y = critic_target(cfg, nets, state, rows, target_key)
+    q_mean, q_std = ensemble_mean_std(nets.critic.apply(state.critic.params, rows.observations, rows.actions))
+    q_mean, q_std = jax.lax.stop_gradient(q_mean), jax.lax.stop_gradient(q_std)
+    return normalized_scores(q_mean, q_std, y, cfg.score_eps), jnp.abs(q_mean - y), q_std
+
+
+def calibration_step(cfg: CSACLCBConfig, nets: Nets, state: LCBState, calib, key):
+    """q_hat <- the conformal quantile (miscoverage cfg.alpha) of the normalised held-out scores,
+    capped at q_hat_max when set."""
+    scores, abs_err, sigma = calibration_scores(cfg, nets, state, calib, key)
+    q_hat = conformal.conformal_quantile(scores, cfg.alpha)
+    if cfg.q_hat_max is not None:
+        q_hat = jnp.minimum(q_hat, cfg.q_hat_max)
+    return state._replace(q_hat=q_hat), {"q_hat": q_hat, "calib_abs_err": jnp.mean(abs_err),
+                                         "calib_sigma": jnp.mean(sigma),
+                                         "calib_width": jnp.mean(2.0 * q_hat * sigma)}
+
+
+def update(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, key):
+    """One gradient step: critics, actor (+ temperature), target ensemble. Calibration is separate
+    (the trainer calls `calibration_step` every calib_every updates)."""
+    critic_key, actor_key = jax.random.split(key)
+    state, critic_m = critic_update(cfg, nets, state, batch, critic_key)
+    state, actor_m = actor_update(cfg, nets, state, batch, actor_key)
+    state = target_update(cfg, state)
+    return state._replace(step=state.step + 1), {**critic_m, **actor_m, "q_hat": state.q_hat}
+
+
+def policy(nets: Nets, params, obs, key=None):
+    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A]."""
+    mean, log_std = nets.actor.apply(params, obs)
+    if key is None:
+        return jnp.tanh(mean)
+    return networks.sample_tanh_gaussian(key, mean, log_std)[0]
+
+
+def make(config: Optional[CSACLCBConfig] = None, obs_dim: int = None, act_dim: int = None,
+         validate: bool = True) -> Agent:
+    """The agent. validate=False skips the config checks (a hyperparameter grid whose numeric
+    fields are traced values; the grid checks them itself before compiling)."""
+    cfg = config or CSACLCBConfig()
+    if validate:
+        cfg = cfg.validate()
+    nets = make_networks(cfg, obs_dim, act_dim)
+    return Agent(
+        name="csac-lcb", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
+        init=lambda key: init_state(cfg, nets, key),
+        update=lambda state, batch, key: update(cfg, nets, state, batch, key),
+        calibrate=lambda state, calib, key: calibration_step(cfg, nets, state, calib, key),
+        policy=lambda params, obs, key=None: policy(nets, params, obs, key),
+        policy_params=lambda state: state.actor.params)
+
+
+PRESETS = {"csac-lcb": CSACLCBConfig()}

@@ -1,0 +1,74 @@
+"""Assemble a run from its parts: dataset -> episode split -> normalisation -> agent.
+
+Every entry point that trains or reloads an agent goes through `build_run`, so the held-out split,
+the observation statistics and the reward scale are the same everywhere (training, sweeps,
+coverage and theorem checks on a trained run).
+"""
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from cac_jax import agents, normalization
+from cac_jax.agents.common import return_range_reward_scale
+from cac_jax.data import split_by_episode
+from cac_jax.types import Agent, Dataset, OfflineData
+
+
+class BuiltRun(NamedTuple):
+    """agent: the Agent (built for the data's dims); config: its validated config; data: the two
+    splits as numpy, normalised as the agent asks; obs_stats: what `normalization.wrap_policy` needs
+    to act on raw observations; reward_scale: the factor applied to both splits' rewards (1.0 if none)."""
+
+    agent: Agent
+    config: Any
+    data: OfflineData
+    obs_stats: normalization.ObsStats
+    reward_scale: float
+
+
+def split_data(dataset: Dataset, calib_ratio: float = 0.1, split_seed: int = 0) -> OfflineData:
+    """The episode split of `dataset` as host numpy arrays."""
+    data = split_by_episode(dataset, calib_ratio=calib_ratio, seed=split_seed)
+    return OfflineData(*(Dataset(*(np.asarray(x) for x in d)) for d in data))
+
+
+def build_run(algo: str, config, dataset: Dataset, *, calib_ratio: float = 0.1, split_seed: int = 0) -> BuiltRun:
+    """Split `dataset` by episode, normalise states / scale rewards when `config` asks
+    (`normalize_states`, `normalize_rewards`; statistics from the training split only), then build
+    agent `algo` with `config` (fitting what it fits on the training split, e.g. csac-group's groups).
+    Raises ValueError on an unknown algorithm or an invalid config."""
+    config = (config or agents.get_config(algo)).validate()
+    data = split_data(dataset, calib_ratio, split_seed)
+    stats = (normalization.fit(data.train) if getattr(config, "normalize_states", False)
+             else normalization.identity(data.train.obs_dim))
+    data = normalization.normalise(data, stats)
+    scale = 1.0
+    if getattr(config, "normalize_rewards", False):
+        scale = return_range_reward_scale(data.train)
+        data = OfflineData(*(d._replace(rewards=(np.asarray(d.rewards) * scale).astype(np.float32)) for d in data))
+    if algo == "csac-group":
+        from cac_jax.agents import csac_group
+        agent = csac_group.make(config, data.train.obs_dim, data.train.act_dim, train_data=data.train)
+    else:
+        agent = agents.make_agent(algo, data.train.obs_dim, data.train.act_dim, config=config)
+    return BuiltRun(agent, config, data, stats, scale)
+
+
+def discounted_returns_to_go(dataset: Dataset, gamma: float) -> np.ndarray:
+    """G_t = sum_k gamma^k r_{t+k} within each episode (cut at the episode's last row: a time-limit
+    or stream cut ends the sum there, so G_t is biased low near such cuts). [N] float64.
+
+    The Monte Carlo value of the data's own actions, what a critic's Q at data actions estimates.
+    Rows of one episode must be consecutive and in time order (as the loaders keep them)."""
+    rewards = np.asarray(dataset.rewards, np.float64)
+    ids = np.asarray(dataset.episode_ids)
+    out = np.zeros_like(rewards)
+    running = 0.0
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        if t == rewards.shape[0] - 1 or ids[t + 1] != ids[t]:
+            running = 0.0
+        running = rewards[t] + gamma * running
+        out[t] = running
+    return out

@@ -1,0 +1,234 @@
+"""A seeds x hyperparameter grid of one algorithm as ONE compiled program, evaluated as it trains.
+
+    python -m experiments.sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 \
+        --axis actor_lr=3e-5,3e-4 --axis alpha=0.1,0.02 --out results/sweeps --tag lcb-explore
+
+Every run of the grid (product of the --axis values, x --seeds) is one row of a vmapped program
+(`cac_jax.sharding.grid` + `grid_agent`): fields the agent can take traced (learning rates, csac's
+alpha / alpha_q / value_scale_min, csac-lcb's alpha / bc_weight ...) vary inside it. Training runs
+in chunks of --eval-every updates; after each chunk every run's policy is evaluated (MJX on a GPU,
+all runs x --eval-episodes episodes in one call). Files in <out>/<tag>/, each rewritten as soon as
+a chunk finishes: config.json, metrics.csv (run x log block), eval.csv (run x evaluation),
+runs.csv (final score per run), summary.json (per grid cell: mean, std and 95% bootstrap interval
+over seeds of the final score; the data's Monte Carlo value for the Q diagnosis), and for csac-lcb
+a held-out coverage check of the final intervals.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cac_jax import agents, normalization, sharding
+from cac_jax.data import load_dataset
+from cac_jax.data.registry import ENV_OF_DATASET
+from cac_jax.run import build_run, discounted_returns_to_go
+from cac_jax.stats import bootstrap_ci
+from cac_jax.train import TrainConfig, make_trainer, validate_data
+
+
+def parse_axis(text: str):
+    """'actor_lr=3e-5,3e-4' -> ('actor_lr', [3e-5, 3e-4])."""
+    if "=" not in text:
+        raise ValueError(f"--axis expects field=v1,v2,..., got {text!r}")
+    field, values = text.split("=", 1)
+    try:
+        parsed = [float(v) for v in values.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--axis {field}: values must be numbers, got {values!r}") from None
+    if not parsed:
+        raise ValueError(f"--axis {field} has no values")
+    return field.strip(), parsed
+
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", required=True)
+    p.add_argument("--algo", default="csac-lcb", help=f"one of {', '.join(agents.ALGORITHMS)}")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="fixed config override")
+    p.add_argument("--axis", action="append", metavar="FIELD=V1,V2", default=[], help="a grid axis")
+    p.add_argument("--seeds", type=int, default=4)
+    p.add_argument("--seed", type=int, default=0, help="seeds are seed, seed+1, ...")
+    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--calib-every", type=int, default=50)
+    p.add_argument("--log-every", type=int, default=1000)
+    p.add_argument("--calib-ratio", type=float, default=0.1)
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--eval-every", type=int, default=None, help="updates between evaluations (default: steps)")
+    p.add_argument("--eval-episodes", type=int, default=100)
+    p.add_argument("--eval-backend", default="auto", choices=("auto", "mjx", "gym"))
+    p.add_argument("--eval-env", default=None)
+    p.add_argument("--out", default="results/sweeps")
+    p.add_argument("--tag", default=None, help="sub-directory name (default <env>-<algo>)")
+    return p
+
+
+def grid_cells(axes: dict, seeds: list[int]):
+    """The grid with a seed axis riding last: (hparams dict of [R] arrays, seeds [R], cell index [R])."""
+    if not axes:
+        return {}, np.asarray(seeds), np.zeros(len(seeds), np.int64)
+    g = sharding.grid(**axes, seed=seeds)
+    seed_col = g.pop("seed")
+    cell = np.arange(seed_col.shape[0]) // len(seeds)
+    return g, seed_col, cell
+
+
+def write_csv(path, rows):
+    if not rows:
+        return
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def write_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+    os.replace(tmp, path)
+
+
+def cell_summary(axes, hparams, cell, final_scores):
+    out = []
+    for c in range(int(cell.max()) + 1):
+        rows = np.where(cell == c)[0]
+        scores = np.asarray([final_scores[i] for i in rows], np.float64)
+        lo, hi = bootstrap_ci(scores)
+        out.append({**{k: float(hparams[k][rows[0]]) for k in axes}, "seeds": int(rows.size),
+                    "score_mean": float(scores.mean()), "score_std": float(scores.std()),
+                    "ci95_low": lo, "ci95_high": hi, "scores": scores.tolist()})
+    return out
+
+
+def lcb_coverage(agent_cfg, nets_of, state, calib, key, alphas, splits: int = 200):
+    """Theorem 1 on the trained critics: per run, q_hat (at that run's miscoverage, alphas [R]) from a
+    random half of the held-out rows, coverage of the other half, over `splits` random halvings.
+    Returns the per-run mean coverage, its spread over splits and each run's target band."""
+    from cac_jax import conformal
+    from cac_jax.agents import csac_lcb
+
+    cfg = dataclasses.replace(agent_cfg, calib_batch=None)
+    scores = jax.vmap(lambda s: csac_lcb.calibration_scores(cfg, nets_of, s, calib, key)[0])(state)
+    scores = np.asarray(scores)
+    n_total = scores.shape[1]
+    n_cal = n_total // 2
+    rng = np.random.default_rng(0)
+    cover = np.zeros((scores.shape[0], splits))
+    for j in range(splits):
+        perm = rng.permutation(n_total)
+        cal, test = perm[:n_cal], perm[n_cal:]
+        q = np.asarray(jax.vmap(conformal.conformal_quantile)(jnp.asarray(scores[:, cal]), jnp.asarray(alphas)))
+        cover[:, j] = np.mean(scores[:, test] <= q[:, None], axis=1)
+    return {"mean_coverage_per_run": cover.mean(1).tolist(), "split_std_per_run": cover.std(1).tolist(),
+            "n_calibration": n_cal, "n_test": n_total - n_cal, "splits": splits,
+            "band_per_run": [[1 - a, 1 - a + 1 / (n_cal + 1)] for a in np.asarray(alphas, np.float64).tolist()]}
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    from experiments.make_dataset import install_maker
+    from experiments.train import parse_overrides
+    install_maker()
+    try:
+        axes = dict(parse_axis(a) for a in args.axis)
+        config = agents.get_config(args.algo, **parse_overrides(args.set)).validate()
+        seeds = list(range(args.seed, args.seed + args.seeds))
+        hparams, seed_col, cell = grid_cells(axes, seeds)
+        env_name = args.eval_env or ENV_OF_DATASET.get(args.env)
+        if env_name is None:
+            raise ValueError(f"cannot tell which environment evaluates {args.env!r}: pass --eval-env")
+        eval_every = args.eval_every or args.steps
+        if eval_every % args.log_every or args.steps % eval_every:
+            raise ValueError(f"--eval-every={eval_every} must be a multiple of --log-every and divide --steps")
+        train_cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, calib_every=args.calib_every,
+                                log_every=args.log_every).validate()
+        dataset = load_dataset(args.env)
+        run = build_run(args.algo, config, dataset, calib_ratio=args.calib_ratio, split_seed=args.split_seed)
+        validate_data(run.agent, train_cfg, run.data)
+        if hparams:
+            sharding.check_grid(args.algo, config, hparams, run.data.calib.size)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+    tag = args.tag or f"{args.env}-{args.algo}"
+    out_dir = os.path.join(args.out, tag)
+    os.makedirs(out_dir, exist_ok=True)
+    num_runs = int(seed_col.shape[0])
+    obs_dim, act_dim = run.data.train.obs_dim, run.data.train.act_dim
+    build = sharding.grid_agent(args.algo, config, obs_dim, act_dim)
+    gamma = getattr(config, "gamma", 0.99)
+    mc = discounted_returns_to_go(run.data.train, gamma)
+    meta = {"env": args.env, "algo": args.algo, "algo_config": dataclasses.asdict(config), "axes": axes,
+            "seeds": seeds, "steps": args.steps, "eval_every": eval_every, "eval_episodes": args.eval_episodes,
+            "train": dataclasses.asdict(train_cfg), "calib_ratio": args.calib_ratio,
+            "train_size": run.data.train.size, "calib_size": run.data.calib.size, "reward_scale": run.reward_scale,
+            "data_mc_return_mean": float(mc.mean()), "device": jax.devices()[0].device_kind,
+            "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")}
+    write_json(os.path.join(out_dir, "config.json"), meta)
+
+    blocks = eval_every // args.log_every
+    hp_tree = {k: jnp.asarray(v) for k, v in hparams.items()}
+    init = jax.jit(jax.vmap(lambda k, h: make_trainer(build(h), train_cfg).init(k)))
+    chunk = jax.jit(jax.vmap(lambda s, d, h: make_trainer(build(h), train_cfg).run_blocks(s, d, blocks),
+                             in_axes=(0, None, 0)))
+    keys = jnp.asarray(sharding.seed_keys(seed_col))
+    state = init(keys, hp_tree)
+    data_dev = jax.device_put(run.data)
+    policy = normalization.wrap_policy(run.agent.policy, run.obs_stats)
+    eval_key = jax.random.PRNGKey(10_000)
+    from cac_jax.evaluate import evaluate_seeds
+
+    metric_rows, eval_rows = [], []
+    run_cols = [{"run": i, "seed": int(seed_col[i]), **{k: float(hparams[k][i]) for k in axes}} for i in range(num_runs)]
+    final = None
+    start = time.time()
+    for done in range(eval_every, args.steps + 1, eval_every):
+        state, metrics = chunk(state, data_dev, hp_tree)
+        metrics = jax.device_get(metrics)
+        train_s = time.time() - start
+        for b in range(blocks):
+            for i in range(num_runs):
+                metric_rows.append({**run_cols[i], **{k: float(np.asarray(v)[i, b]) for k, v in sorted(metrics.items())}})
+        params = jax.vmap(run.agent.policy_params)(state.agent)
+        result = evaluate_seeds(policy, params, env_name, args.eval_episodes, eval_key, backend=args.eval_backend)
+        final = np.asarray(result.normalized_mean, np.float64)
+        for i in range(num_runs):
+            eval_rows.append({**run_cols[i], "step": done, "normalized_score": float(final[i]),
+                              "return_mean": float(result.mean_return[i]), "train_seconds": round(train_s, 1)})
+        write_csv(os.path.join(out_dir, "metrics.csv"), metric_rows)
+        write_csv(os.path.join(out_dir, "eval.csv"), eval_rows)
+        finite = bool(np.all(np.isfinite(metrics.get("critic_loss", np.zeros(1)))))
+        print(f"[{tag}] {done}/{args.steps} updates, {time.time() - start:.0f} s, finite={finite}, "
+              f"score by cell: {[round(c['score_mean'], 1) for c in cell_summary(axes, hparams, cell, final)]}",
+              flush=True)
+    summary = {**meta, "wall_seconds": round(time.time() - start, 1), "updates_per_second_total":
+               round(num_runs * args.steps / max(time.time() - start, 1e-9), 1),
+               "cells": cell_summary(axes, hparams, cell, final)}
+    if args.algo == "csac-lcb":
+        from cac_jax.agents import csac_lcb
+        nets = csac_lcb.make_networks(config, obs_dim, act_dim)
+        alphas = hparams.get("alpha", np.full(num_runs, config.alpha, np.float32))
+        summary["coverage"] = lcb_coverage(config, nets, state.agent, jax.device_put(run.data.calib),
+                                           jax.random.PRNGKey(7), alphas)
+    write_csv(os.path.join(out_dir, "runs.csv"), [{**run_cols[i], "final_score": float(final[i])} for i in range(num_runs)])
+    write_json(os.path.join(out_dir, "summary.json"), summary)
+    print(json.dumps({"tag": tag, "cells": [{k: v for k, v in c.items() if k != "scores"} for c in summary["cells"]],
+                      "coverage": summary.get("coverage", {}).get("mean_coverage_per_run")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""csac-lcb: the ensemble interval by hand, calibration against a hand-ranked quantile, coverage of
+normalised scores on a heteroscedastic problem (Beta bounds), vmap = solo, resume = straight, grids."""
+import dataclasses
+import math
+from fractions import Fraction
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cac_jax import agents, conformal, networks, sharding
+from cac_jax.agents import csac_lcb
+from cac_jax.train import TrainConfig, make_trainer
+from synthetic import random_dataset, split
+
+TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_critics=3, calib_batch=None)
+
+
+def tiny_data():
+    return split(random_dataset(num_episodes=24, episode_len=20), calib_episodes=6)
+
+
+def test_interval_pieces_by_hand():
+    q = jnp.array([[1.0, 2.0], [3.0, 6.0]])  # 2 members x 2 points
+    mean, std = csac_lcb.ensemble_mean_std(q)
+    np.testing.assert_allclose(mean, [2.0, 4.0])
+    np.testing.assert_allclose(std, [1.0, 2.0])  # population std: |3 - 1| / 2, |6 - 2| / 2
+    scores = csac_lcb.normalized_scores(mean, std, jnp.array([4.0, 1.0]), eps=0.0)
+    np.testing.assert_allclose(scores, [2.0, 1.5])
+    np.testing.assert_allclose(csac_lcb.lower_bound(mean, std, 1.5), [0.5, 1.0])
+
+
+def test_calibration_step_is_the_exact_quantile_of_hand_scores():
+    cfg = csac_lcb.CSACLCBConfig(**TINY, alpha=0.18)
+    data = tiny_data()
+    nets = csac_lcb.make_networks(cfg, 11, 3)
+    state = csac_lcb.init_state(cfg, nets, jax.random.PRNGKey(0))._replace(q_hat=jnp.float32(0.7))
+    key = jax.random.PRNGKey(3)
+    new_state, metrics = csac_lcb.calibration_step(cfg, nets, state, data.calib, key)
+
+    # by hand: a' ~ pi(s') with the key the target uses, y = r + gamma (1 - d) (m' - 0.7 s'),
+    # score = |m - y| / (s + eps), threshold = the ceil((n+1)(1-alpha))-th smallest
+    c = data.calib
+    target_key = jax.random.split(key)[1]
+    mu, log_std = nets.actor.apply(state.actor.params, c.next_observations)
+    a_next = np.asarray(networks.sample_tanh_gaussian(target_key, mu, log_std)[0])
+    q_next = np.asarray(nets.critic.apply(state.critic_target, c.next_observations, a_next), np.float64)
+    y = np.asarray(c.rewards) + 0.99 * (1 - np.asarray(c.terminals)) * (q_next.mean(0) - 0.7 * q_next.std(0))
+    q = np.asarray(nets.critic.apply(state.critic.params, c.observations, c.actions), np.float64)
+    scores = np.sort(np.abs(q.mean(0) - y) / (q.std(0) + cfg.score_eps))
+    n = scores.size
+    k = math.ceil((n + 1) * (1 - Fraction("0.18")))
+    np.testing.assert_allclose(float(new_state.q_hat), scores[k - 1], rtol=1e-4)
+    assert float(metrics["q_hat"]) == float(new_state.q_hat)
+
+
+def test_calibration_rows_are_distinct_and_all_when_batch_is_large():
+    data = tiny_data()
+    rows = csac_lcb.calibration_rows(data.calib, jax.random.PRNGKey(0), 50)
+    obs = np.asarray(rows.observations)
+    assert obs.shape[0] == 50
+    assert len({tuple(r) for r in obs.round(6)}) == 50  # no row drawn twice
+    full = csac_lcb.calibration_rows(data.calib, jax.random.PRNGKey(0), 10 ** 6)
+    np.testing.assert_array_equal(np.asarray(full.rewards), np.asarray(data.calib.rewards))
+
+
+def test_normalised_scores_cover_and_adapt_on_heteroscedastic_data():
+    # y = f(x) + (0.1 + x) eps; ensemble members f(x) + (0.1 + x) z_j: spread proportional to the noise.
+    rng = np.random.default_rng(0)
+    n, m, splits, alpha = 199, 400, 600, 0.1
+    x = rng.uniform(0, 1, size=(splits, n + m))
+    scale = 0.1 + x
+    y = np.sin(6 * x) + scale * rng.normal(size=x.shape)
+    members = np.sin(6 * x)[None] + scale[None] * rng.normal(size=(5,) + x.shape)
+    mean, std = members.mean(0), members.std(0)
+    norm = np.asarray(csac_lcb.normalized_scores(jnp.asarray(mean), jnp.asarray(std), jnp.asarray(y), 1e-6))
+    plain = np.abs(mean - y)
+    q_norm = np.asarray(jax.vmap(lambda s: conformal.conformal_quantile(s, alpha))(jnp.asarray(norm[:, :n])))
+    q_plain = np.asarray(jax.vmap(lambda s: conformal.conformal_quantile(s, alpha))(jnp.asarray(plain[:, :n])))
+    inside = norm[:, n:] <= q_norm[:, None]
+    # marginal: coverage | calibration ~ Beta(k, n+1-k), so over splits the mean is k/(n+1) with
+    # standard error sqrt(var(BetaBinomial)/m^2 / splits)
+    k, b, mean_cov = conformal.coverage_distribution(n, alpha)
+    var = (k * b / ((k + b) ** 2 * (k + b + 1))) + (k * b) / ((k + b) ** 2 * m)  # Beta var + binomial part
+    se = math.sqrt(var / splits)
+    assert abs(inside.mean() - mean_cov) < 4 * se
+    assert 1 - alpha <= mean_cov < 1 - alpha + 1 / (n + 1)
+    # adaptive: in the noisiest fifth the plain score under-covers, the normalised one does not
+    noisy = x[:, n:] > 0.8
+    cov_norm_noisy = inside[noisy].mean()
+    cov_plain_noisy = (plain[:, n:] <= q_plain[:, None])[noisy].mean()
+    assert cov_plain_noisy < 0.85
+    assert cov_norm_noisy > 0.88
+
+
+def _train(steps=200, cfg=None):
+    agent = agents.make_agent("csac-lcb", 11, 3, config=cfg or agents.get_config("csac-lcb", **TINY))
+    return agent, make_trainer(agent, TrainConfig(steps=steps, batch_size=32, calib_every=20, log_every=100))
+
+
+def test_vmapped_seeds_equal_solo_runs_and_metrics_are_finite():
+    data = tiny_data()
+    _, trainer = _train()
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    vm_state, vm_metrics = jax.jit(jax.vmap(trainer.train, in_axes=(0, None)))(keys, data)
+    solo_state, solo_metrics = jax.jit(trainer.train)(keys[1], data)
+    # float32 sums differ in the last bits between the batched and the solo program and 200 steps
+    # of Adam amplify them; a wrong key or a leak between seeds would differ at O(1)
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], vm_state)), jax.tree.leaves(solo_state)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)
+    for name in ("critic_loss", "actor_loss", "q_hat", "calib_width", "sigma_policy"):
+        assert np.all(np.isfinite(np.asarray(vm_metrics[name]))), name
+    # calibrated: q_hat moved off its initial value and differs between seeds
+    q_hat = np.asarray(vm_metrics["q_hat"])
+    assert np.all(q_hat != 1.0) and q_hat[0, -1] != q_hat[1, -1]
+
+
+def test_resume_in_chunks_is_bit_identical():
+    data = tiny_data()
+    _, trainer = _train(steps=400)
+    run_blocks = jax.jit(trainer.run_blocks, static_argnums=2)
+    start = trainer.init(jax.random.PRNGKey(5))
+    straight, m_straight = run_blocks(start, data, 4)
+    half, m1 = run_blocks(start, data, 2)
+    resumed, m2 = run_blocks(half, data, 2)
+    for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(m_straight["q_hat"][2:]), np.asarray(m2["q_hat"]))
+
+
+def test_grid_default_row_is_the_plain_run_and_bc_weight_acts():
+    data = tiny_data()
+    cfg = agents.get_config("csac-lcb", **TINY)
+    train_cfg = TrainConfig(steps=200, batch_size=32, calib_every=20, log_every=100)
+    hparams = sharding.grid(bc_weight=[0.0, 5.0], alpha=[0.1])
+    sharding.check_grid("csac-lcb", cfg, hparams, data.calib.size)
+    grid_train = sharding.make_agent_grid_train("csac-lcb", cfg, train_cfg, 11, 3)
+    keys = jnp.asarray(sharding.seed_keys([0, 0]))
+    g_state, g_metrics = jax.jit(jax.vmap(grid_train, in_axes=(0, None, 0)))(keys, data, hparams)
+    _, trainer = _train()
+    plain_state, plain_metrics = jax.jit(trainer.train)(keys[0], data)
+    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[0], g_state)), jax.tree.leaves(plain_state)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-3)  # see the vmap test
+    # a strong BC term pulls the policy's mean action towards the data's
+    gap = np.asarray(g_metrics["bc_mse"])[:, -1]
+    assert gap[1] < gap[0]
+
+
+def test_config_and_grid_errors_name_the_field():
+    with pytest.raises(ValueError, match="num_critics"):
+        agents.get_config("csac-lcb", num_critics=1).validate()
+    with pytest.raises(ValueError, match="calib_batch"):
+        agents.get_config("csac-lcb", calib_batch=5).validate()
+    with pytest.raises(ValueError, match="bc_weight"):
+        sharding.check_grid("csac-lcb", None, sharding.grid(bc_weight=[0.0, -1.0]), 1000)
+    with pytest.raises(ValueError, match="cannot sweep"):
+        sharding.check_grid("csac-lcb", None, sharding.grid(num_critics=[2.0, 3.0]), 1000)
