@@ -143,7 +143,7 @@ def main(argv=None):
     install_maker()
     try:
         axes = dict(parse_axis(a) for a in args.axis)
-        config = agents.get_config(args.algo, **parse_overrides(args.set)).validate()
+        config = agents.get_config(args.algo, **parse_overrides(args.set, agents.get_config(args.algo))).validate()
         seeds = list(range(args.seed, args.seed + args.seeds))
         hparams, seed_col, cell = grid_cells(axes, seeds)
         env_name = args.eval_env or ENV_OF_DATASET.get(args.env)

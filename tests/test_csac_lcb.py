@@ -32,14 +32,15 @@ def test_interval_pieces_by_hand():
 
 
 def test_calibration_step_is_the_exact_quantile_of_hand_scores():
-    cfg = csac_lcb.CSACLCBConfig(**TINY, alpha=0.18)
+    cfg = csac_lcb.CSACLCBConfig(**TINY, alpha=0.18, target_pessimism=0.7)
     data = tiny_data()
     nets = csac_lcb.make_networks(cfg, 11, 3)
-    state = csac_lcb.init_state(cfg, nets, jax.random.PRNGKey(0))._replace(q_hat=jnp.float32(0.7))
+    # q_hat must not enter the target: a state with another q_hat gives the same threshold
+    state = csac_lcb.init_state(cfg, nets, jax.random.PRNGKey(0))._replace(q_hat=jnp.float32(123.0))
     key = jax.random.PRNGKey(3)
     new_state, metrics = csac_lcb.calibration_step(cfg, nets, state, data.calib, key)
 
-    # by hand: a' ~ pi(s') with the key the target uses, y = r + gamma (1 - d) (m' - 0.7 s'),
+    # by hand: a' ~ pi(s') with the key the target uses, y = r + gamma (1 - d) (m' - 0.7 sigma'), kappa = 0.7,
     # score = |m - y| / (s + eps), threshold = the ceil((n+1)(1-alpha))-th smallest
     c = data.calib
     target_key = jax.random.split(key)[1]

@@ -14,11 +14,18 @@ ensemble and its *scale* from split-conformal calibration:
   `alpha` (`cac_jax.conformal.conformal_quantile`). Then [m - q_hat sigma, m + q_hat sigma] covers
   a fresh held-out target with probability in [1 - alpha, 1 - alpha + 1/(n + 1)) (Theorem 1 with a
   locally weighted score; the guarantee needs nothing about the ensemble being right).
-* The lower end L(s, a) = m(s, a) - q_hat sigma(s, a) is what the agent acts on (Theorem 3's pi_L
-  made practical): the actor maximises L at its own actions and the critic target bootstraps
-  from L at a' ~ pi(.|s'):  y = r + gamma (1 - d) L_target(s', a'), L_target from the Polyak target
-  ensemble. The pessimism coefficient q_hat is thereby calibrated to a coverage level instead of
-  hand-tuned per dataset (SAC-N's min over N members, EDAC's ensemble size).
+* The lower end L(s, a) = m(s, a) - q_hat sigma(s, a) is what the actor maximises at its own
+  actions (Theorem 3's pi_L made practical). The pessimism coefficient q_hat is thereby calibrated
+  to a coverage level instead of hand-tuned per dataset.
+* The critic target bootstraps from a *fixed* ensemble lower bound,
+      y = r + gamma (1 - d) (m'(s', a') - target_pessimism sigma'(s', a')),  a' ~ pi(.|s'),
+  from the Polyak target ensemble (target_pessimism ~ 1.5 is SAC-N's min over 10 members). It
+  must not use q_hat: the calibrated scores are residuals against y, and with q_hat inside y a
+  score is roughly gamma q_hat sigma'(s', a') / sigma(s, a) plus noise, so every recalibration
+  would multiply q_hat by the upper quantile of sigma'/sigma (> 1 where the policy's next actions
+  are less certain than the data's) and q_hat grows geometrically (seen within 400 updates).
+  With y free of q_hat, the interval [m - q_hat sigma, m + q_hat sigma] covers the very target
+  the critics learn, on held-out data, at level 1 - alpha.
 
 Optional behaviour-cloning anchor (`bc_weight`, off by default): + bc_weight * mean ||tanh(mu(s)) -
 a_data||^2 in the actor loss, for comparison with TD3+BC-style regularisation.
@@ -56,6 +63,7 @@ class CSACLCBConfig:
     score_eps: eps in |m - y| / (sigma + eps), in the units of Q (rewards as the dataset gives them).
     init_q_hat: the coefficient used before the first calibration.
     q_hat_max: optional cap on the calibrated coefficient (None = none).
+    target_pessimism: kappa of the critic target m' - kappa sigma' (fixed; see the module docstring).
     calib_batch: held-out rows scored per calibration, drawn without replacement (None = all).
     bc_weight: weight of the optional behaviour-cloning term in the actor loss.
     init_entropy / autotune_entropy / target_entropy / entropy_lr: SAC's temperature eta
@@ -78,6 +86,7 @@ class CSACLCBConfig:
     score_eps: float = 1e-3
     init_q_hat: float = 1.0
     q_hat_max: Optional[float] = None
+    target_pessimism: float = 1.0
     calib_batch: Optional[int] = 10_000
     bc_weight: float = 0.0
     init_entropy: float = 1.0
@@ -92,6 +101,8 @@ class CSACLCBConfig:
             raise ValueError(f"csac-lcb config field 'num_critics' must be an integer >= 2, got {self.num_critics!r}")
         if not self.score_eps > 0.0:
             raise ValueError(f"csac-lcb config field 'score_eps' must be positive, got {self.score_eps}")
+        if self.target_pessimism < 0.0:
+            raise ValueError(f"csac-lcb config field 'target_pessimism' must be >= 0, got {self.target_pessimism}")
         if self.bc_weight < 0.0:
             raise ValueError(f"csac-lcb config field 'bc_weight' must be >= 0, got {self.bc_weight}")
         if self.q_hat_max is not None and not self.q_hat_max > 0.0:
@@ -169,12 +180,12 @@ def interval(nets: Nets, critic_params, q_hat, obs, act):
 
 
 def critic_target(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, key):
-    """y = r + gamma (1 - d) L_target(s', a'), a' ~ pi(.|s'), L_target = lower bound of the target
-    ensemble with the current q_hat. [B], no gradient."""
+    """y = r + gamma (1 - d) (m' - target_pessimism sigma')(s', a'), a' ~ pi(.|s'), from the target
+    ensemble. Independent of q_hat (module docstring). [B], no gradient."""
     mean, log_std = nets.actor.apply(state.actor.params, batch.next_observations)
     next_action, _ = networks.sample_tanh_gaussian(key, mean, log_std)
     q_next = nets.critic.apply(state.critic_target, batch.next_observations, next_action)
-    next_lower = lower_bound(*ensemble_mean_std(q_next), state.q_hat)
+    next_lower = lower_bound(*ensemble_mean_std(q_next), cfg.target_pessimism)
     return jax.lax.stop_gradient(batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_lower)
 
 

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# The Conformal SAC study on a GPU host, one stage per call (each well under 10 minutes on an H100):
+#   bash experiments/queues/csac_study.sh explore-hopper     # Algorithm 1 readings + csac-lcb grid, 100k
+#   bash experiments/queues/csac_study.sh final-hopper       # csac-lcb vs IQL vs CQL-tuned, 300k x 4 seeds
+#   bash experiments/queues/csac_study.sh final-walker2d
+# Results go to $OUT (or results/sweeps) as each sweep finishes; datasets are made with the card's
+# recipe (Gymnasium, numpy policy) and checked against the card's content hash, so they are the
+# same bytes as on any other machine. LCB_SET (e.g. "--set actor_lr=3e-4") fixes the csac-lcb
+# config of the final stages.
+set -uo pipefail
+stage=${1:?stage}
+OUT=${OUT:-results/sweeps}
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 CAC_DATA=${CAC_DATA:-$PWD/runs/cache}
+log="$OUT/log-$stage.txt"
+sweep() { python3 -m experiments.sweep --out runs/sweeps --eval-episodes 100 "$@" 2>&1 | tee -a "$log"; pack; }
+pack() { tar czf "$OUT/sweeps-$stage.tgz" -C runs sweeps 2>/dev/null; }
+data() { python3 -m experiments.make_dataset "$1" 2>&1 | tail -5 | tee -a "$log"; }
+case $stage in
+  explore-hopper)
+    data hopper-medium
+    sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
+      --axis actor_lr=3e-5,3e-4 --axis alpha=0.1,0.02 --axis bc_weight=0,0.25 --tag hopper-lcb-explore
+    sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 \
+      --axis alpha=0.05,0.1,0.2 --axis actor_lr=3e-5,3e-4 --tag hopper-csac-none
+    sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 \
+      --axis value_scale_min=0.5,1.0 --tag hopper-csac-vsm
+    sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 --calib-every 10 \
+      --tag hopper-csac-calib10
+    sweep --env hopper-medium --algo csac --seeds 2 --steps 100000 --eval-every 50000 \
+      --set alpha_q_mode=cql --axis alpha_q=1,10 --tag hopper-csac-cql
+    ;;
+  final-hopper|final-walker2d)
+    env=${stage#final-}-medium
+    data "$env"
+    sweep --env "$env" --algo csac-lcb --seeds 4 --steps 300000 --eval-every 100000 ${LCB_SET:-} --tag "$env-csac-lcb-300k"
+    sweep --env "$env" --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag "$env-iql-300k"
+    sweep --env "$env" --algo cql-tuned --seeds 4 --steps 300000 --eval-every 100000 --tag "$env-cql-tuned-300k"
+    ;;
+  *) echo "unknown stage $stage"; exit 2 ;;
+esac
+pack
