@@ -1,6 +1,6 @@
 """Split-conformal prediction for Q-values.
 
-The threshold (DESIGN.md section 4) is the k-th smallest of n calibration scores with
+The threshold (docs/design.md section 2) is the k-th smallest of n calibration scores with
 k = ceil((n + 1)(1 - alpha)), and +inf when k > n. Two traps are avoided on purpose:
 * floating-point ceil: (n + 1) * (1 - alpha) evaluated in floats is off by one for many pairs
   (n = 999, alpha = 0.18 gives 820.0000000000001 -> 821). We compute k = (n + 1) - floor((n + 1) alpha)

@@ -54,7 +54,7 @@ OBS_DIM, ACT_DIM = 11, 3  # hopper
 CALIB_FRACTION = 0.1
 FULL_STEPS = 100_000  # the default run length (TrainConfig.steps), for the compile measurement
 
-# GPU targets (issue 6). Each: (label, how to read the value from results, comparison, threshold).
+# GPU targets. Each: (label, how to read the value from results, comparison, threshold).
 TARGETS = [
     ("csac updates/s, 1 seed", ("train", "csac", 1, "updates_per_s_total"), ">=", 8_000),
     ("csac updates/s, 32 seeds total", ("train", "csac", 32, "updates_per_s_total"), ">=", 60_000),

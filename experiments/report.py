@@ -8,7 +8,7 @@ reported as "not run", one without summary.json as "incomplete".
 Conventions of the reported statistics (stated in every table):
 * final score = the normalized score of the policy at the last evaluated step, per seed;
 * best during training = max over evaluated steps, per seed (a labelled extra column only: it selects
-  on the test environment, which is how the paper reports, DESIGN.md section 4);
+  on the test environment, which is how the paper reports, docs/design.md section 3);
 * std = sample standard deviation over seeds (ddof=1; 0 for a single seed);
 * 95% CI = percentile bootstrap over seeds (10,000 resamples of the seed scores with replacement,
   a fixed generator seed, so the same files give the same interval).

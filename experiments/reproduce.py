@@ -1,4 +1,4 @@
-"""Reproduce the paper's experiments (issue 8): Table 1, Figure 1, section 5.5 stability, ablations,
+"""Reproduce the paper's experiments: Table 1, Figure 1, section 5.5 stability, ablations,
 the hyperparameter grid, Theorems 3/4 measured, and a plain-language report.
 
     python -m experiments.reproduce table1 --dry-run          # print the training commands

@@ -46,7 +46,7 @@ def test_theorem1_wrong_quantiles_are_detected(theorem1_rows):
 
 
 def test_rank_offset_one_is_numpy_quantile_higher():
-    """The 'wrong' rank k+1 is what np.quantile(s, k/n, method='higher') returns (DESIGN.md)."""
+    """The 'wrong' rank k+1 is what np.quantile(s, k/n, method='higher') returns (docs/design.md section 2)."""
     s = np.asarray(jax.random.exponential(jax.random.PRNGKey(4), (100,)))
     k = math.ceil(101 * 0.9)
     assert float(cv.shifted_quantile(jnp.asarray(s), ALPHA, 1)) == np.quantile(s, k / 100, method="higher")

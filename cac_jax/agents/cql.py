@@ -15,7 +15,7 @@ grows while the gap exceeds the threshold tau (`cql_target_action_gap`) and shri
 log_alpha' is projected onto [log_alpha_prime_min, log_alpha_prime_max] after every step.
 
 Details checked against CORL's `algorithms/offline/cql.py` and its `configs/offline/cql/*/medium_v2.yaml`
-(the "CQL-T" numbers in DESIGN.md), and what this module does:
+(the "CQL-T" numbers in docs/design.md section 6), and what this module does:
 * penalty weight (`cql_alpha`) 10, 10 sampled actions, importance sampling on, CQL temperature 1,
   no Lagrange, no clipping of the gap (cql_clip_diff_min/max = -inf/inf): `cql-tuned` does the same
   (the gap is never clipped here).
@@ -113,7 +113,7 @@ PRESETS = {
     # reference default weight; built from sac.PRESETS["sac"] so the two columns cannot drift apart.
     "cql-untuned": CQLConfig(**{f.name: getattr(sac.PRESETS["sac"], f.name)
                                 for f in dataclasses.fields(sac.SACConfig)}, cql_weight=5.0),
-    # DESIGN.md's tuned CORL configuration (see the module docstring for each field).
+    # the tuned CORL configuration (see the module docstring for each field).
     "cql-tuned": CQLConfig(cql_weight=10.0, cql_num_actions=10, cql_lagrange=False, actor_lr=3e-5,
                            critic_lr=3e-4, entropy_lr=3e-5, hidden=(256, 256, 256),
                            critic_hidden=(256, 256, 256), log_std_min=-20.0, log_std_max=2.0,

@@ -4,7 +4,7 @@ Every piece is a pure function of (state, batch, key) so it can be imported alon
 `critic_update`, `actor_update`, `value_update`, `target_update` and `calibration_step`, composed
 by `update`. Hyperparameter defaults are the paper's Table 4.
 
-Choices the paper leaves open (DESIGN.md, "The paper's method, where it is ambiguous"):
+Choices the paper leaves open (docs/design.md section 3):
 * Value-target scaling y_V' = y_V * clip(1 - q_tilde, min_scale, 1), q_tilde = q_alpha / (std(y_V) + eps).
   Left unclipped the factor turns negative once q_alpha > std(y_V) and flips the sign of the value
   target; we clip it to [`value_scale_min`, 1] (default [0, 1]: at most "no value", never "negative
