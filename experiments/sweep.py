@@ -67,6 +67,8 @@ def build_parser():
     p.add_argument("--eval-episodes", type=int, default=100)
     p.add_argument("--eval-backend", default="auto", choices=("auto", "mjx", "gym"))
     p.add_argument("--eval-env", default=None)
+    p.add_argument("--policy-coverage-episodes", type=int, default=0,
+                   help="csac-lcb: episodes per run for the coverage check at the policy's own actions (0 = skip)")
     p.add_argument("--out", default="results/sweeps")
     p.add_argument("--tag", default=None, help="sub-directory name (default <env>-<algo>)")
     return p
@@ -134,6 +136,54 @@ def lcb_coverage(agent_cfg, nets_of, state, calib, key, alphas, splits: int = 20
     return {"mean_coverage_per_run": cover.mean(1).tolist(), "split_std_per_run": cover.std(1).tolist(),
             "n_calibration": n_cal, "n_test": n_total - n_cal, "splits": splits,
             "band_per_run": [[1 - a, 1 - a + 1 / (n_cal + 1)] for a in np.asarray(alphas, np.float64).tolist()]}
+
+
+def lcb_policy_coverage(config, nets_of, states, policy_params, agent_policy, obs_stats, env_name, backend,
+                        num_episodes: int = 32, horizon: int = 300, seed: int = 0):
+    """Coverage where it matters: at the policy's own actions. Per run, roll the final deterministic
+    policy out, and at every step whose discounted Monte Carlo return is complete (the episode
+    terminated, or >= `horizon` steps remain) compare the run's interval [m - q_hat sigma, m + q_hat
+    sigma] at (s_t, pi(s_t)) with G_t and with the one-step target. Exchangeability does not hold
+    there (the policy's state-action distribution is not the data's), so no level is promised; what
+    pessimism needs is L <= G_t, reported as `lower_below_return`."""
+    from cac_jax.agents import csac_lcb
+    from experiments.coverage import discounted_returns, rollouts_gym, rollouts_mjx
+
+    gamma = config.gamma
+    fn = rollouts_mjx if backend == "mjx" else rollouts_gym
+    runs = jax.tree.leaves(states)[0].shape[0]
+
+    def all_runs_policy(params, obs, key=None):
+        # one rollout for every run: episodes [runs * num_episodes], run r owns rows r*E .. (r+1)*E-1
+        per_run = obs.reshape((runs, num_episodes) + obs.shape[1:])
+        return jax.vmap(lambda p, o: agent_policy(p, o))(params, per_run).reshape(obs.shape[:1] + (-1,))
+
+    rolls = fn(env_name, all_runs_policy, policy_params, obs_stats, runs * num_episodes, 1000, seed)
+    out = []
+    for i in range(runs):
+        state_i = jax.tree.map(lambda x: x[i], states)
+        roll = {k: v[i * num_episodes:(i + 1) * num_episodes] for k, v in rolls.items()}
+        alive = roll["alive"]
+        g = discounted_returns(roll["rew"], alive, gamma)
+        lengths = alive.sum(1)
+        terminated = (roll["term"] & alive).any(1)
+        t = np.arange(alive.shape[1])[None]
+        complete = alive & (terminated[:, None] | (lengths[:, None] - t >= horizon))
+        norm = lambda o: ((o - obs_stats.mean) / obs_stats.std).astype(np.float32)
+        obs, act = norm(roll["obs"][complete]), roll["act"][complete].astype(np.float32)
+        lo, hi = csac_lcb.interval(nets_of, state_i.critic.params, state_i.q_hat, obs, act)
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        batch = csac_lcb.Transition(obs, act, roll["rew"][complete].astype(np.float32), norm(roll["next_obs"][complete]),
+                                    roll["term"][complete].astype(np.float32))
+        y = np.asarray(csac_lcb.critic_target(config, nets_of, state_i, batch, jax.random.PRNGKey(seed)), np.float64)
+        g_c = g[complete]
+        out.append({"run": i, "points": int(g_c.size), "mean_episode_length": float(lengths.mean()),
+                    "mc_return_mean": float(g_c.mean()) if g_c.size else float("nan"),
+                    "q_mid_mean": float(((lo + hi) / 2).mean()) if g_c.size else float("nan"),
+                    "cover_mc_return": float(np.mean((lo <= g_c) & (g_c <= hi))) if g_c.size else float("nan"),
+                    "lower_below_return": float(np.mean(lo <= g_c)) if g_c.size else float("nan"),
+                    "cover_one_step_target": float(np.mean((lo <= y) & (y <= hi))) if g_c.size else float("nan")})
+    return out
 
 
 def main(argv=None):
@@ -223,6 +273,12 @@ def main(argv=None):
         alphas = hparams.get("alpha", np.full(num_runs, config.alpha, np.float32))
         summary["coverage"] = lcb_coverage(config, nets, state.agent, jax.device_put(run.data.calib),
                                            jax.random.PRNGKey(7), alphas)
+        write_json(os.path.join(out_dir, "summary.json"), summary)
+        if args.policy_coverage_episodes:
+            backend = "mjx" if args.eval_backend == "mjx" or (args.eval_backend == "auto" and jax.default_backend() == "gpu") else "gym"
+            summary["policy_coverage"] = lcb_policy_coverage(
+                config, nets, state.agent, jax.vmap(run.agent.policy_params)(state.agent), run.agent.policy,
+                run.obs_stats, env_name, backend, num_episodes=args.policy_coverage_episodes)
     write_csv(os.path.join(out_dir, "runs.csv"), [{**run_cols[i], "final_score": float(final[i])} for i in range(num_runs)])
     write_json(os.path.join(out_dir, "summary.json"), summary)
     print(json.dumps({"tag": tag, "cells": [{k: v for k, v in c.items() if k != "scores"} for c in summary["cells"]],

@@ -33,9 +33,11 @@ case $stage in
   final-hopper|final-walker2d)
     env=${stage#final-}-medium
     data "$env"
-    sweep --env "$env" --algo csac-lcb --seeds 4 --steps 300000 --eval-every 100000 ${LCB_SET:-} --tag "$env-csac-lcb-300k"
+    sweep --env "$env" --algo csac-lcb --seeds 4 --steps 300000 --eval-every 100000 ${LCB_SET:-} \
+      --policy-coverage-episodes 16 --tag "$env-csac-lcb-300k"
     sweep --env "$env" --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag "$env-iql-300k"
     sweep --env "$env" --algo cql-tuned --seeds 4 --steps 300000 --eval-every 100000 --tag "$env-cql-tuned-300k"
+    sweep --env "$env" --algo td3bc --seeds 4 --steps 300000 --eval-every 100000 --tag "$env-td3bc-300k"
     ;;
   *) echo "unknown stage $stage"; exit 2 ;;
 esac
