@@ -483,6 +483,10 @@ def test_cache_dir(tmp_path, monkeypatch):
 
 @pytest.fixture
 def cache(tmp_path, monkeypatch):
+    """A fresh cache and no dataset cards (so hand-made files under project names are not checked
+    against the committed cards' content hashes; tests/test_identity.py covers that check)."""
+    from cac_jax.data import identity
+    monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "no-cards"))
     monkeypatch.setenv("CAC_DATA", str(tmp_path / "cache"))
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     previous = set_dataset_maker(None)

@@ -1,4 +1,6 @@
 """The dataset generator: deterministic rollouts of committed policies, level choice, medium-replay."""
+import json
+
 import numpy as np
 import pytest
 
@@ -16,15 +18,50 @@ def test_committed_policy_hash_matches_its_card(medium):
     assert digest == info["sha256"]
 
 
-def test_gym_rollout_is_deterministic_for_a_seed(medium, tmp_path, monkeypatch):
+def test_numpy_actor_matches_the_jax_policy_and_rows_are_independent(medium):
+    """The rollout's float64 actor computes the committed policy (to float32 rounding), and each row's
+    action is the same bits whatever batch it is computed in."""
+    import jax.numpy as jnp
+
+    from cac_jax.data import rollout
     params, policy = medium
-    a = generate.rollout_gym("hopper", policy, params, 120, 4, seed=3)
-    b = generate.rollout_gym("hopper", policy, params, 120, 4, seed=3)
-    c = generate.rollout_gym("hopper", policy, params, 120, 4, seed=4)
+    obs = np.random.default_rng(0).normal(size=(16, 11)).astype(np.float32)
+    actor = rollout.NumpyActor(generate.actor_spec(params)["params"])
+    batch = actor.act(obs, None)
+    np.testing.assert_allclose(batch, np.asarray(policy(params, jnp.asarray(obs))), atol=1e-5)
+    rows = np.concatenate([actor.act(obs[i:i + 1], None) for i in range(16)])
+    np.testing.assert_array_equal(rows, batch)
+    np.testing.assert_array_equal(actor.act(obs[::-1], None), batch[::-1])
+
+
+def test_exact_products_do_not_depend_on_the_summation_order():
+    from cac_jax.data import rollout
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=(256, 40)).astype(np.float32) * 0.1
+    x = np.maximum(rng.normal(size=(5, 256)), 0.0) * 3
+    perm = rng.permutation(256)
+    dense = rollout.ExactDense(w, np.zeros(40))
+    permuted = rollout.ExactDense(w[perm], np.zeros(40))
+    np.testing.assert_array_equal(dense(x), permuted(x[:, perm]))  # any order: the same bits
+    np.testing.assert_allclose(dense(x), x @ w.astype(np.float64), rtol=1e-11, atol=1e-11)
+    u = np.linspace(-30, 30, 20001)
+    np.testing.assert_allclose(rollout.det_exp(u), np.exp(u), rtol=1e-15)
+    np.testing.assert_allclose(rollout.det_tanh(u), np.tanh(u), rtol=1e-15, atol=1e-16)
+    np.testing.assert_allclose(rollout.det_tanh(u * 1e-9), np.tanh(u * 1e-9), rtol=1e-15)
+
+
+def test_gym_rollout_bytes_do_not_depend_on_the_number_of_processes(medium, tmp_path, monkeypatch):
+    params, _ = medium
+    a = generate.rollout_gym("hopper", params, 120, 4, seed=3, workers=1, show_progress=False)
+    b = generate.rollout_gym("hopper", params, 120, 4, seed=3, workers=2, show_progress=False)
+    c = generate.rollout_gym("hopper", params, 60, 2, seed=3, workers=2, show_progress=False)
+    d = generate.rollout_gym("hopper", params, 120, 4, seed=4, workers=2, show_progress=False)
     for k in a:
-        np.testing.assert_array_equal(a[k], b[k])
-    assert not np.array_equal(a["actions"], c["actions"])
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        np.testing.assert_array_equal(a[k][:60], c[k], err_msg=k)  # streams are seeded one by one
+    assert not np.array_equal(a["actions"], d["actions"])
     assert a["observations"].shape == (120, 11) and a["qpos"].shape == (120, 6)
+    assert a["actions"].dtype == np.float32 and a["terminals"].dtype == bool
     # each stream of 30 steps ends with a timeout unless it terminated there
     ends = np.arange(29, 120, 30)
     assert np.all(a["timeouts"][ends] | a["terminals"][ends])
@@ -33,13 +70,63 @@ def test_gym_rollout_is_deterministic_for_a_seed(medium, tmp_path, monkeypatch):
     cut = a["terminals"] | a["timeouts"]
     same = ~cut[:-1] & (np.arange(119) % 30 != 29)
     np.testing.assert_array_equal(a["next_observations"][:-1][same], a["observations"][1:][same])
-    # the written file loads through the normal loader with its card in metadata/
-    monkeypatch.setattr(generate, "CARDS_DIR", str(tmp_path / "cards"))
-    card = generate.write_dataset("hopper-medium", a, {"recipe": "test"}, path=tmp_path / "h.hdf5")
+    # the written file loads through the normal loader, with its card (and hash) in metadata/
+    from cac_jax.data import identity
+    monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "cards"))
+    card = generate.write_dataset("hopper-medium", a, {"recipe": "test"}, path=tmp_path / "h.hdf5",
+                                  ends_of_streams=generate.stream_ends(120, 4), host={"seconds": 1.0})
     ds = load_dataset(str(tmp_path / "h.hdf5"), env="hopper")
     assert ds.size == 120 and card["transitions"] == 120
     assert card["episodes"] == int(np.max(np.asarray(ds.episode_ids))) + 1
-    np.testing.assert_allclose(card["return_mean"], generate.episode_returns(a).mean())
+    assert card["content_sha256"] == identity.file_content_sha256(tmp_path / "h.hdf5")
+    assert "seconds" not in json.loads((tmp_path / "cards" / "hopper-medium.json").read_text())
+    assert json.loads((tmp_path / "h.host.json").read_text())["seconds"] == 1.0
+
+
+def test_card_statistics_keep_stream_fragments_apart():
+    """Stream A (1005 rows): a 1000-step time-limit episode, then 5 rows cut by the stream's end.
+    Stream B (10 rows): a 3-step episode ending in a terminal, then 7 rows cut by the stream's end."""
+    n = 1015
+    term, tout = np.zeros(n, bool), np.zeros(n, bool)
+    tout[999] = True  # the env's time limit
+    tout[1004] = True  # stream A cut (the generator marks cuts as timeouts)
+    term[1007] = True
+    tout[1014] = True  # stream B cut
+    data = {"rewards": np.ones(n, np.float32), "terminals": term, "timeouts": tout}
+    stats = generate.card_statistics("hopper", data, ends_of_streams=[1004, 1014])
+    assert stats["episodes"] == 4 and stats["complete_episodes"] == 2
+    assert stats["return_mean"] == 501.5 and stats["return_min"] == 3.0 and stats["return_max"] == 1000.0
+    assert stats["terminals"] == 1 and stats["timeouts"] == 1
+    np.testing.assert_allclose(stats["return_se"], np.std([1000.0, 3.0], ddof=1) / np.sqrt(2))
+    frag = stats["fragments"]
+    assert frag["count"] == 2 and frag["transitions"] == 12
+    assert frag["return_min"] == 5.0 and frag["return_max"] == 7.0
+    # without the stream ends, the short timeout at row 1004 looks like a (short) time limit
+    assert generate.card_statistics("hopper", data)["fragments"]["count"] == 1
+
+
+def test_remade_dataset_is_checked_against_its_card(tmp_path, monkeypatch, capsys):
+    from cac_jax.data import identity
+    from experiments import make_dataset
+
+    monkeypatch.setenv("CAC_DATA", str(tmp_path / "cache"))
+    monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "cards"))
+    kw = dict(transitions=40, num_streams=2, workers=2, show_progress=False, reference_episodes=3)
+    card = make_dataset.make_named("hopper-random", **kw)
+    card_file = tmp_path / "cards" / "hopper-random.json"
+    assert json.loads(card_file.read_text())["content_sha256"] == card["content_sha256"]
+    assert card["reference_return"]["stochastic"]["episodes"] == 3
+    assert "seconds" in json.loads((tmp_path / "cache" / "datasets" / "hopper-random.host.json").read_text())
+    assert make_dataset.main(["hopper-random", "--verify"]) == 0
+    again = make_dataset.make_named("hopper-random", workers=1, **{k: v for k, v in kw.items() if k != "workers"})
+    assert again["content_sha256"] == card["content_sha256"] and "matches" in capsys.readouterr().out
+    # a card recording other bytes: the remade file is reported, the card is left alone
+    card_file.write_text(json.dumps({**card, "content_sha256": "0" * 64}))
+    with pytest.raises(make_dataset.IdentityMismatch, match="0" * 64):
+        make_dataset.make_named("hopper-random", **kw)
+    assert json.loads(card_file.read_text())["content_sha256"] == "0" * 64
+    assert make_dataset.main(["hopper-random", "--verify"]) == 2
+    assert "make dataset ENV=hopper-random" in capsys.readouterr().err
 
 
 def test_choose_levels_and_replay_until():
@@ -64,8 +151,11 @@ def test_medium_replay_rebuild_repeats_the_run_and_checks_the_medium_hash(tmp_pa
 
     from experiments import make_dataset
 
+    from cac_jax.data import identity
+
     monkeypatch.setattr(generate, "POLICIES_DIR", str(tmp_path / "policies"))
-    monkeypatch.setattr(generate, "CARDS_DIR", str(tmp_path / "cards"))
+    monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "cards"))
+    monkeypatch.setenv("CAC_DATA", str(tmp_path / "cache"))
     cfg = generate.BehaviorConfig(env="hopper", num_envs=2, env_steps=400, start_steps=100, updates_per_step=1,
                                   batch_size=32, snapshot_every=100, eval_episodes=1, hidden=(16, 16))
     run = generate.train_behavior_gym(cfg, out_dir=None, progress=False)

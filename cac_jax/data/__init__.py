@@ -7,22 +7,41 @@ Everything here is numpy on the host; nothing is compiled. Typical use:
 
 The dataset generator (behavior-policy rollouts) lives in its own module above agents and envs and
 is not imported here; it plugs into `load_dataset` through `set_dataset_maker`.
-"""
-from cac_jax.data.build import (concatenate, dataset_to_arrays, episode_ids_from_flags,
-                                episode_lengths, make_dataset, renumber_episodes, take_rows)
-from cac_jax.data.hdf5_d4rl import load_d4rl_hdf5, read_d4rl_metadata, write_d4rl_hdf5
-from cac_jax.data.minari import load_minari, local_minari_ids, resolve_minari
-from cac_jax.data.paths import cac_data_dir, dataset_path, datasets_dir, minari_datasets_dir
-from cac_jax.data.registry import (DATASET_NAMES, ENV_OF_DATASET, ENVS, KINDS, env_of,
-                                   load_dataset, set_dataset_maker)
-from cac_jax.data.split import min_calib_size, split_by_episode
-from cac_jax.data.validate import ACTION_TOL, ENV_DIMS, DatasetError, validate_arrays
 
-__all__ = [
-    "ACTION_TOL", "DATASET_NAMES", "ENVS", "ENV_DIMS", "ENV_OF_DATASET", "KINDS", "DatasetError",
-    "cac_data_dir", "concatenate", "dataset_path", "dataset_to_arrays",
-    "datasets_dir", "env_of", "episode_ids_from_flags", "episode_lengths", "load_d4rl_hdf5",
-    "load_dataset", "load_minari", "local_minari_ids", "make_dataset", "min_calib_size",
-    "minari_datasets_dir", "read_d4rl_metadata", "renumber_episodes", "resolve_minari",
-    "set_dataset_maker", "split_by_episode", "take_rows", "validate_arrays", "write_d4rl_hdf5",
-]
+The names below are imported on first use (PEP 562), so that importing one submodule (e.g. the
+JAX-free `cac_jax.data.rollout` in a rollout worker process) does not import all of them.
+"""
+import importlib
+
+_EXPORTS = {
+    "build": ("concatenate", "dataset_to_arrays", "episode_ids_from_flags", "episode_lengths",
+              "make_dataset", "renumber_episodes", "take_rows"),
+    "hdf5_d4rl": ("load_d4rl_hdf5", "read_d4rl_metadata", "write_d4rl_hdf5"),
+    "identity": ("DatasetIdentityError", "content_sha256", "file_content_sha256"),
+    "minari": ("load_minari", "local_minari_ids", "resolve_minari"),
+    "paths": ("cac_data_dir", "dataset_path", "datasets_dir", "minari_datasets_dir"),
+    "registry": ("DATASET_NAMES", "ENV_OF_DATASET", "ENVS", "KINDS", "env_of", "load_dataset",
+                 "set_dataset_maker"),
+    "split": ("min_calib_size", "split_by_episode"),
+    "validate": ("ACTION_TOL", "ENV_DIMS", "DatasetError", "validate_arrays"),
+}
+_MODULE_OF = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted(_MODULE_OF)
+
+
+def __getattr__(name):
+    if name in _MODULE_OF:
+        value = getattr(importlib.import_module(f"{__name__}.{_MODULE_OF[name]}"), name)
+        globals()[name] = value
+        return value
+    try:
+        return importlib.import_module(f"{__name__}.{name}")
+    except ModuleNotFoundError as err:
+        if err.name != f"{__name__}.{name}":
+            raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_MODULE_OF))

@@ -9,9 +9,11 @@ Two stages, both compiled programs on the accelerator:
    `medium` = the snapshot whose evaluated return is nearest one third of expert's, `random` =
    the untrained initial policy.
 2. `rollout`: 1000-step episodes of a committed policy with actions *sampled* from the stochastic
-   policy, `num_envs` streams side by side, written as D4RL-layout hdf5 (`infos/qpos`, `infos/qvel`,
-   `metadata/`) into the cache. Deterministic for a seed on each backend: MJX (GPU) or Gymnasium
-   (C MuJoCo on the CPU).
+   policy, independent streams, written as D4RL-layout hdf5 (`infos/qpos`, `infos/qvel`,
+   `metadata/`) into the cache, with a content hash on the dataset's card. The Gymnasium rollout
+   (`rollout_gym`, the backend of every committed card) gives the same bytes on every machine and
+   for any number of processes (see `cac_jax.data.rollout`); `rollout_mjx` (GPU) is deterministic
+   for a seed on one machine only and gives other bytes.
 """
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import hashlib
 import json
 import os
 import time
+from pathlib import Path
 from typing import NamedTuple, Optional
 
 import flax.serialization
@@ -33,7 +36,6 @@ from cac_jax.types import Transition
 MAX_EPISODE_STEPS = 1000
 POLICIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                             "datasets", "policies")
-CARDS_DIR = os.path.join(os.path.dirname(POLICIES_DIR), "cards")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,99 +325,157 @@ def rollout_mjx(env_name: str, policy, params, num_transitions: int, num_envs: i
     return out
 
 
-def rollout_gym(env_name: str, policy, params, num_transitions: int, num_envs: int, seed: int) -> dict:
-    """The same recipe in Gymnasium (C MuJoCo on the CPU): `num_envs` streams stepped together,
-    the policy jitted on the batch of their observations."""
-    from cac_jax.envs import make_env
+def actor_spec(params, hidden=(256, 256)) -> dict:
+    """What the JAX-free rollout workers (`cac_jax.data.rollout`) need to evaluate a committed
+    actor: its numpy parameters and the log-std clip range of the SAC preset it was trained with."""
+    cfg = dataclasses.replace(sac.PRESETS["sac-online"], hidden=tuple(hidden))
+    return {"params": jax.tree.map(np.asarray, params), "log_std_min": float(cfg.log_std_min),
+            "log_std_max": float(cfg.log_std_max)}
 
-    if num_transitions % num_envs:
-        raise ValueError("num_transitions must be a multiple of num_envs")
-    steps = num_transitions // num_envs
-    envs = [make_env(env_name, backend="gym") for _ in range(num_envs)]
-    act = jax.jit(policy)
-    obs = np.stack([e.reset(seed=seed * 100_003 + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
-    ep_step = np.zeros(num_envs, np.int64)
-    rec = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals",
-                           "timeouts", "qpos", "qvel")}
-    key = jax.random.PRNGKey(seed)
-    from tqdm.auto import tqdm
-    for t in tqdm(range(steps), desc=f"rollout {env_name}", unit="step", unit_scale=num_envs, leave=False):
-        actions = np.asarray(act(params, jnp.asarray(obs), jax.random.fold_in(key, t)))
-        row = {k: [] for k in rec}
-        for i, e in enumerate(envs):
-            data = e.unwrapped.data
-            row["qpos"].append(np.array(data.qpos))
-            row["qvel"].append(np.array(data.qvel))
-            next_obs, reward, terminated, truncated, _ = e.step(actions[i])
-            ep_step[i] += 1
-            timeout = (ep_step[i] >= MAX_EPISODE_STEPS or truncated) and not terminated
-            # copies: obs is overwritten in place below, and a view would record the *next* state
-            for k, v in (("observations", obs[i].copy()), ("actions", actions[i]), ("rewards", reward),
-                         ("next_observations", next_obs), ("terminals", terminated), ("timeouts", timeout)):
-                row[k].append(v)
-            if terminated or timeout:
-                next_obs, _ = e.reset()
-                ep_step[i] = 0
-            obs[i] = next_obs
-        for k in rec:
-            rec[k].append(np.asarray(row[k]))
-    for e in envs:
-        e.close()
-    out = {k: np.swapaxes(np.stack(v), 0, 1).reshape((num_transitions,) + np.shape(v[0])[1:]) for k, v in rec.items()}
-    out["terminals"] = out["terminals"].astype(bool)
-    out["timeouts"] = out["timeouts"].astype(bool)
-    tail = np.zeros((num_envs, steps), bool)
-    tail[:, -1] = True
-    out["timeouts"] = np.logical_or(out["timeouts"], tail.reshape(-1) & ~out["terminals"])
-    return {k: (v.astype(np.float32) if v.dtype == np.float64 else v) for k, v in out.items()}
+
+def rollout_gym(env_name: str, params, num_transitions: int, num_streams: int, seed: int,
+                workers: Optional[int] = None, hidden=(256, 256), show_progress: bool = True) -> dict:
+    """The same recipe in Gymnasium (C MuJoCo on the CPU), giving the same bytes on every machine
+    and for any number of worker processes: `num_streams` independent streams (stream i is rows
+    [i * T, (i + 1) * T), T = num_transitions / num_streams), each seeded on its own, the actor in
+    exact numpy float64 (see `cac_jax.data.rollout` for why and how), one process per group of
+    streams (`workers`, default os.cpu_count())."""
+    from cac_jax.data import rollout
+    return rollout.rollout(env_name, actor_spec(params, hidden), num_transitions, num_streams, seed,
+                           workers=workers, show_progress=show_progress)
+
+
+def stream_ends(num_transitions: int, num_streams: int, offset: int = 0) -> np.ndarray:
+    """Row index of the last row of each stream of a rollout laid out stream after stream."""
+    steps = num_transitions // num_streams
+    return offset + steps * np.arange(1, num_streams + 1) - 1
+
+
+def episode_table(arrays: dict, ends_of_streams=None) -> dict:
+    """Every episode of a dataset in row order: {"start", "length", "return" (float64), "kind"},
+    kind 0 = ended by a terminal, 1 = by the 1000-step time limit, 2 = a fragment: the episode
+    still running when its stream was cut (it ends at a row of `ends_of_streams`, or at the last
+    row of the data, without a terminal and before 1000 steps; the file marks it a timeout)."""
+    term = np.asarray(arrays["terminals"]) != 0
+    tout = np.asarray(arrays["timeouts"]) != 0
+    n = term.shape[0]
+    ends = term | tout
+    ends[-1] = True
+    last = np.flatnonzero(ends)
+    start = np.concatenate([[0], last[:-1] + 1])
+    length = last - start + 1
+    rewards = np.asarray(arrays["rewards"], np.float64)
+    ret = np.array([rewards[s:e + 1].sum() for s, e in zip(start, last)]) if n else np.zeros(0)
+    cut = np.zeros(n, bool)
+    cut[-1] = True
+    if ends_of_streams is not None:
+        cut[np.asarray(ends_of_streams, np.int64)] = True
+    kind = np.where(term[last], 0, np.where(length >= MAX_EPISODE_STEPS, 1, np.where(cut[last] | ~tout[last], 2, 1)))
+    return {"start": start, "length": length, "return": ret, "kind": kind}
 
 
 def episode_returns(arrays: dict) -> np.ndarray:
-    ends = np.logical_or(arrays["terminals"], arrays["timeouts"])
-    ids = np.concatenate([[0], np.cumsum(ends)[:-1]])
-    return np.bincount(ids, weights=arrays["rewards"].astype(np.float64))
+    """Returns of every episode, fragments included, as the loader splits them."""
+    return episode_table(arrays)["return"]
 
 
-def dataset_card(name: str, arrays: dict, recipe: dict) -> dict:
-    """The card's fields (also written into the hdf5's metadata/ group)."""
+def card_statistics(env: str, arrays: dict, ends_of_streams=None) -> dict:
+    """The card's numbers. Return statistics and the terminal / timeout counts are over complete
+    episodes only; the fragments (each stream's cut-off last episode) are reported apart, because
+    their returns are short by construction and their timeouts are not the env's time limit."""
     from cac_jax.envs import normalized_score
 
+    t = episode_table(arrays, ends_of_streams)
+    complete = t["kind"] != 2
+    r = t["return"][complete]
+    n = int(complete.sum())
+    std = float(r.std(ddof=1)) if n > 1 else 0.0
+    frag = t["return"][~complete]
+    stats = {"transitions": int(np.shape(arrays["rewards"])[0]), "episodes": int(t["kind"].size),
+             "complete_episodes": n}
+    if n:
+        stats.update({"return_mean": float(r.mean()), "return_std": std, "return_se": std / np.sqrt(n),
+                      "return_min": float(r.min()), "return_max": float(r.max()),
+                      "normalized_mean": float(normalized_score(env, r.mean())),
+                      "episode_length_mean": float(t["length"][complete].mean())})
+    stats.update({"terminals": int(np.sum(t["kind"] == 0)), "timeouts": int(np.sum(t["kind"] == 1)),
+                  "fragments": {"count": int(frag.size), "transitions": int(t["length"][~complete].sum()),
+                                "return_mean": float(frag.mean()) if frag.size else None,
+                                "return_min": float(frag.min()) if frag.size else None,
+                                "return_max": float(frag.max()) if frag.size else None,
+                                "note": "the episode each stream was cut in; marked a timeout in the file, "
+                                        "left out of the statistics above"}})
+    return stats
+
+
+def dataset_card(name: str, arrays: dict, recipe: dict, ends_of_streams=None,
+                 content_sha256: Optional[str] = None) -> dict:
+    """The card's fields (also written into the hdf5's metadata/ group)."""
     env = name.split("-")[0]
-    returns = episode_returns(arrays)
-    return {"name": name, "env": env, "env_version": "v5", **recipe,
-            "transitions": int(arrays["rewards"].shape[0]), "episodes": int(returns.shape[0]),
-            "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-            "return_min": float(returns.min()), "return_max": float(returns.max()),
-            "normalized_mean": float(np.mean(normalized_score(env, returns))),
-            "terminals": int(np.sum(arrays["terminals"])), "timeouts": int(np.sum(arrays["timeouts"]))}
+    card = {"name": name, "env": env, "env_version": "v5"}
+    if content_sha256:
+        card["content_sha256"] = content_sha256
+    return {**card, **recipe, **card_statistics(env, arrays, ends_of_streams)}
 
 
-def write_dataset(name: str, arrays: dict, recipe: dict, path: Optional[str] = None) -> dict:
-    """Atomically write the D4RL-layout file into the cache and the card into datasets/cards/."""
+def d4rl_arrays(arrays: dict) -> dict:
+    """The generator's arrays (qpos / qvel at top level) under D4RL's keys (infos/qpos, infos/qvel)."""
+    main = {k: arrays[k] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
+    main["infos/qpos"], main["infos/qvel"] = arrays["qpos"], arrays["qvel"]
+    return main
+
+
+def write_dataset(name: str, arrays: dict, recipe: dict, path: Optional[str] = None, ends_of_streams=None,
+                  write_card: bool = True, host: Optional[dict] = None) -> dict:
+    """Atomically write the D4RL-layout file into the cache, hash its arrays (see
+    `cac_jax.data.identity`; the hash is cached beside the file) and return the card with
+    `content_sha256`; write_card: also write it to datasets/cards/<name>.json.
+
+    host: machine-dependent facts (seconds, host name, ...), written to `<file stem>.host.json`
+    beside the file, never into the card, so regenerating a dataset leaves the git tree unchanged.
+    """
+    from cac_jax.data import identity
     from cac_jax.data.hdf5_d4rl import write_d4rl_hdf5
     from cac_jax.data.paths import dataset_path
 
-    card = dataset_card(name, arrays, recipe)
-    path = str(path or dataset_path(name))
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    main = {k: arrays[k] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
-    main["infos/qpos"], main["infos/qvel"] = arrays["qpos"], arrays["qvel"]
+    path = Path(path or dataset_path(name))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    main = d4rl_arrays(arrays)
+    digest = identity.content_sha256(main)
+    card = dataset_card(name, arrays, recipe, ends_of_streams, digest)
     write_d4rl_hdf5(path, main, card)
-    os.makedirs(CARDS_DIR, exist_ok=True)
-    with open(os.path.join(CARDS_DIR, f"{name}.json"), "w") as f:
-        json.dump(card, f, indent=2)
+    identity.remember_sha256(path, digest)
+    if host is not None:
+        write_json(path.with_name(path.stem + ".host.json"), {"name": name, "file": str(path),
+                                                               "content_sha256": digest, **host})
+    if write_card:
+        write_card_file(card)
     return card
 
 
+def write_json(path, obj) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+def write_card_file(card: dict) -> None:
+    from cac_jax.data import identity
+    os.makedirs(identity.CARDS_DIR, exist_ok=True)
+    write_json(identity.card_path(card["name"]), card)
+
+
 def read_card(name: str) -> dict:
-    with open(os.path.join(CARDS_DIR, f"{name}.json")) as f:
+    from cac_jax.data import identity
+    with open(identity.card_path(name)) as f:
         return json.load(f)
 
 
 def concat_arrays(*parts: dict) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 
 
 # --- snapshots and the stop rule -----------------------------------------------------------------

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from cac_jax.data.hdf5_d4rl import load_d4rl_hdf5
+from cac_jax.data.identity import check_project_file
 from cac_jax.data.minari import load_minari, resolve_minari
 from cac_jax.data.paths import dataset_path
 from cac_jax.data.validate import ACTION_TOL
@@ -52,7 +53,7 @@ def set_dataset_maker(maker: Optional[DatasetMaker]) -> Optional[DatasetMaker]:
 
 
 def _load_project(name: str, env: str | None, make_missing: Optional[DatasetMaker],
-                  action_tol: float | None) -> Dataset:
+                  action_tol: float | None, accept_foreign: Optional[bool]) -> Dataset:
     path = dataset_path(name)
     if not path.is_file():
         maker = make_missing if make_missing is not None else _maker
@@ -62,12 +63,14 @@ def _load_project(name: str, env: str | None, make_missing: Optional[DatasetMake
         maker(name, path)
         if not path.is_file():
             raise FileNotFoundError(f"the dataset maker ran for {name!r} but did not create {path}")
+    check_project_file(name, path, accept_foreign)
     return load_d4rl_hdf5(path, env=env or env_of(name), action_tol=action_tol)
 
 
 def load_dataset(name_or_path, env: str | None = None, *,
                  make_missing: Optional[DatasetMaker] = None,
-                 action_tol: float | None = ACTION_TOL) -> Dataset:
+                 action_tol: float | None = ACTION_TOL,
+                 accept_foreign: Optional[bool] = None) -> Dataset:
     """Load a dataset by project name, file path, Minari directory or Minari id.
 
     Dispatch, first match wins:
@@ -82,6 +85,10 @@ def load_dataset(name_or_path, env: str | None = None, *,
 
     env: 'hopper' / 'halfcheetah' / 'walker2d' (or a gym id like 'Hopper-v5'): check obs/act sizes
         against it. Defaults: the env of a project name; a Minari dataset's env_spec; else no check.
+    accept_foreign: a project dataset's file must have the content sha256 its card records (checked
+        on first use, cached beside the file; see `cac_jax.data.identity`), else DatasetIdentityError
+        naming the file, both hashes and the rebuild command. True accepts such a file with a
+        warning; None (default) reads the environment variable CAC_ACCEPT_FOREIGN_DATA.
     Returns a numpy `Dataset` (see `cac_jax.data.build`).
     """
     text = str(name_or_path)
@@ -96,7 +103,7 @@ def load_dataset(name_or_path, env: str | None = None, *,
         raise ValueError(f"{path}: unsupported file type {path.suffix!r}; expected a D4RL-layout "
                          f".hdf5/.h5 file or a Minari dataset directory")
     if text in ENV_OF_DATASET:
-        return _load_project(text, env, make_missing, action_tol)
+        return _load_project(text, env, make_missing, action_tol, accept_foreign)
     try:
         resolve_minari(text)
     except FileNotFoundError:
