@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from cac_jax import agents, normalization
 from cac_jax.checkpoint import Checkpointer
 from cac_jax.data import load_dataset, split_by_episode
+from cac_jax.data.identity import check_same_dataset, dataset_record
 from cac_jax.data.registry import ENV_OF_DATASET
 from cac_jax.train import RunState, TrainConfig, make_trainer, validate_data
 from cac_jax.types import Dataset, OfflineData
@@ -139,12 +140,14 @@ def run_config_dict(args, train_cfg, algo_cfg, chunk, data):
             "train": dataclasses.asdict(train_cfg), "algo_config": dataclasses.asdict(algo_cfg),
             "chunk": chunk, "calib_ratio": args.calib_ratio, "split_seed": args.split_seed,
             "train_size": data.train.size, "calib_size": data.calib.size,
+            "dataset": dataset_record(args.env, data.train.size + data.calib.size),
             "jax": jax.__version__, "device": jax.devices()[0].device_kind}
 
 
 def check_resume_config(run_dir, config):
     with open(os.path.join(run_dir, "config.json")) as f:
         old = json.load(f)
+    check_same_dataset(old.get("dataset"), config["dataset"], os.path.join(run_dir, "config.json"))
     for field in ("env", "algo", "seeds", "seed", "train", "algo_config", "chunk", "calib_ratio", "split_seed"):
         if json.dumps(old.get(field), sort_keys=True) != json.dumps(config.get(field), sort_keys=True):
             raise ValueError(f"--resume: {field!r} differs from the run directory's config.json "

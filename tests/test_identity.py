@@ -134,3 +134,24 @@ def test_no_hash_on_the_card_means_no_check(project, tmp_path):
     (tmp_path / "cards" / "hopper-medium.json").write_text(json.dumps({"name": "hopper-medium"}))
     write_d4rl_hdf5(dataset_path("hopper-medium"), arrays(seed=2))
     assert load_dataset("hopper-medium").size == 12
+
+
+def test_training_run_records_its_data_and_resume_refuses_other_data(tmp_path):
+    """config.json records the dataset's content hash and size; a resume on a file at the same path
+    with other arrays is refused (the driver checks this before compiling anything)."""
+    from experiments import train
+
+    path = tmp_path / "mine.hdf5"
+    write_d4rl_hdf5(path, arrays())
+    record = identity.dataset_record(str(path), 12)
+    assert record == {"source": str(path), "content_sha256": content_sha256(arrays()), "transitions": 12}
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps({"dataset": record}))
+    train.check_resume_config(str(run_dir), {"dataset": identity.dataset_record(str(path), 12)})  # same data
+    write_d4rl_hdf5(path, arrays(seed=5))
+    with pytest.raises(ValueError, match="not the one this run was trained on") as err:
+        train.check_resume_config(str(run_dir), {"dataset": identity.dataset_record(str(path), 12)})
+    assert record["content_sha256"] in str(err.value) and content_sha256(arrays(seed=5)) in str(err.value)
+    # runs recorded before config.json held a dataset hash are not blocked by this check
+    identity.check_same_dataset(None, identity.dataset_record(str(path)), "old/config.json")

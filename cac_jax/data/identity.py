@@ -204,3 +204,44 @@ def check_project_file(name: str, path, accept_foreign: Optional[bool] = None) -
         else:
             raise DatasetIdentityError(path, problem)
     return actual
+
+
+# --- what a training run records about its data ---------------------------------------------------
+
+
+def dataset_file(name_or_path) -> Path:
+    """The file whose arrays a `load_dataset` argument reads: `<cache>/datasets/<name>.hdf5` for a
+    project dataset name, else the path itself (a Minari directory or id is resolved by
+    `file_content_sha256`)."""
+    from cac_jax.data.paths import dataset_path
+    from cac_jax.data.registry import ENV_OF_DATASET
+    text = str(name_or_path)
+    path = Path(text).expanduser()
+    if text in ENV_OF_DATASET and not path.exists():
+        return dataset_path(text)
+    return path
+
+
+def dataset_record(name_or_path, transitions: Optional[int] = None) -> dict:
+    """{"source", "content_sha256", "transitions"} of a dataset a run trains on (the hash of the file
+    actually read, cached beside it, so a project dataset records its card's hash)."""
+    path = dataset_file(name_or_path)
+    try:
+        digest = file_content_sha256(path)
+    except FileNotFoundError:
+        from cac_jax.data.minari import resolve_minari
+        digest = file_content_sha256(resolve_minari(str(name_or_path)))
+    return {"source": str(name_or_path), "content_sha256": digest, "transitions": transitions}
+
+
+def check_same_dataset(recorded: Optional[dict], current: dict, where: str) -> None:
+    """ValueError unless `current` (a `dataset_record`) has the content hash recorded in `where`
+    (a run directory's config.json). A record without a hash (older runs) is not checked."""
+    if not recorded or not recorded.get("content_sha256"):
+        return
+    if recorded["content_sha256"] != current["content_sha256"]:
+        raise ValueError(f"--resume: the dataset {current['source']!r} is not the one this run was trained on: "
+                         f"its content sha256 is {current['content_sha256']} ({current.get('transitions')} "
+                         f"transitions) now, but {where} records {recorded['content_sha256']} "
+                         f"({recorded.get('transitions')} transitions, from {recorded.get('source')!r}). Resume "
+                         f"with that data, or start a new run with another --run-dir")
