@@ -213,7 +213,7 @@ def main(argv=None):
         print(f"error: {err}", file=sys.stderr)
         return 2
 
-    tag = args.tag or f"{args.env}-{args.algo}"
+    tag = args.tag or f"{os.path.basename(args.env).split('.')[0]}-{args.algo}"
     out_dir = os.path.join(args.out, tag)
     os.makedirs(out_dir, exist_ok=True)
     num_runs = int(seed_col.shape[0])
