@@ -11,11 +11,13 @@ set -uo pipefail
 stage=${1:?stage}
 OUT=${OUT:-results/sweeps}
 mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1 CAC_DATA=${CAC_DATA:-$PWD/runs/cache}
+export PYTHONUNBUFFERED=1 CAC_DATA=${CAC_DATA:-$PWD/runs/cache} JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax-cache
 log="$OUT/log-$stage.txt"
 sweep() { python3 -m experiments.sweep --out runs/sweeps --eval-episodes 100 "$@" 2>&1 | tee -a "$log"; pack; }
 pack() { tar czf "$OUT/sweeps-$stage.tgz" -C runs sweeps 2>/dev/null; }
-data() { python3 -m experiments.make_dataset "$1" 2>&1 | tail -5 | tee -a "$log"; }
+# the card's recipe (32 Gymnasium streams, seed 0); prints the content hash and checks it against the card
+data() { python3 -m experiments.make_dataset "$1" --streams 32 --seed 0 2>&1 | tail -40 | tee -a "$log"
+         cp "datasets/cards/$1.json" "$OUT/card-$1.json" 2>/dev/null; }
 case $stage in
   explore-hopper)
     data hopper-medium
