@@ -18,6 +18,8 @@ import math
 import os
 import sys
 import time
+import types
+import typing
 
 import jax
 import jax.numpy as jnp
@@ -25,10 +27,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from cac_jax import agents, normalization
-from cac_jax.checkpoint import Checkpointer
+from cac_jax.checkpoint import Checkpointer, NoReadableCheckpoint
+from cac_jax.io import atomic_open, atomic_write_json
 from cac_jax.data import load_dataset, split_by_episode
 from cac_jax.data.identity import check_same_dataset, dataset_record
 from cac_jax.data.registry import ENV_OF_DATASET
+from cac_jax.data.validate import ENV_DIMS
 from cac_jax.train import RunState, TrainConfig, make_trainer, validate_data
 from cac_jax.types import Dataset, OfflineData
 from experiments.plots import plot_run
@@ -41,17 +45,91 @@ class RunDiverged(RuntimeError):
     pass
 
 
-def parse_overrides(items):
-    """['alpha=0.2', 'hidden=(64, 64)'] -> {'alpha': 0.2, 'hidden': (64, 64)} (Python literals)."""
+_NONE_WORDS = ("none", "null")
+_TRUE_WORDS = ("true", "1", "yes", "on")
+_FALSE_WORDS = ("false", "0", "no", "off")
+
+
+def _type_words(annotation) -> str:
+    """How a config field's type reads in an error message."""
+    args = typing.get_args(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
+        inner = [a for a in args if a is not type(None)]
+        return f"{_type_words(inner[0]) if len(inner) == 1 else 'a value'} or None"
+    if annotation is tuple or typing.get_origin(annotation) is tuple:
+        return "a tuple of ints, one per layer: (64, 64), 64,64 or (64,) for one layer"
+    return {bool: "a bool (true/false)", int: "an int", float: "a float", str: "a string"}.get(
+        annotation, str(annotation))
+
+
+def parse_field_value(text: str, annotation):
+    """Parse `text` as a value of a config field annotated `annotation`; ValueError if it is not one.
+
+    bool: true/false/yes/no/on/off/1/0. int: a decimal integer. float: any float but NaN.
+    tuple (layer widths): '(64, 64)', '[64, 64]' or '64,64'; '(64,)' or '64,' is one layer, a bare
+        '64' is refused (one layer or two?).
+    Optional[X]: 'None' (or 'none', 'null') or an X. str: the text itself (quotes optional).
+    """
+    raw = text.strip()
+    args = typing.get_args(annotation)
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
+        if raw.lower() in _NONE_WORDS:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        if len(inner) != 1:
+            raise ValueError
+        return parse_field_value(raw, inner[0])
+    if annotation is bool:
+        if raw.lower() in _TRUE_WORDS:
+            return True
+        if raw.lower() in _FALSE_WORDS:
+            return False
+        raise ValueError
+    if annotation is int:
+        if not raw.lstrip("+-").replace("_", "").isdigit():
+            raise ValueError
+        return int(raw)
+    if annotation is float:
+        value = float(raw)  # ValueError for 'abc'
+        if math.isnan(value):
+            raise ValueError
+        return value
+    if annotation is tuple or typing.get_origin(annotation) is tuple:
+        if raw[:1] not in "([" and "," not in raw:
+            raise ValueError  # a bare '64': one layer of 64 or (64, 64)? ask rather than guess
+        try:
+            value = ast.literal_eval(raw if raw[:1] in "([" else f"({raw})")
+        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
+            raise ValueError from None
+        if not isinstance(value, (tuple, list)) or not all(type(v) is int for v in value):
+            raise ValueError
+        return tuple(value)
+    if annotation is str:
+        if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"":
+            return raw[1:-1]
+        return raw
+    raise ValueError
+
+
+def parse_overrides(items, config) -> dict:
+    """['alpha=0.2', 'hidden=(64, 64)'] -> {'alpha': 0.2, 'hidden': (64, 64)}, each value parsed by
+    the type of that field of `config` (a config dataclass). Unknown fields keep their text, for
+    `agents.get_config` to refuse with the list of fields. ValueError says what was expected."""
+    hints = typing.get_type_hints(type(config))
+    name = type(config).__name__
     out = {}
     for item in items or []:
         if "=" not in item:
             raise ValueError(f"--set expects field=value, got {item!r}")
-        field, text = item.split("=", 1)
+        field, text = (part.strip() for part in item.split("=", 1))
+        if field not in hints:
+            out[field] = text
+            continue
         try:
-            out[field.strip()] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            out[field.strip()] = text  # a bare string such as alpha_q_mode=cql
+            out[field] = parse_field_value(text, hints[field])
+        except ValueError:
+            raise ValueError(f"--set {field}={text}: {name}.{field} expects {_type_words(hints[field])}, "
+                             f"got {text!r}") from None
     return out
 
 
@@ -99,10 +177,24 @@ def eval_env_of(args) -> str | None:
     if args.no_eval:
         return None
     if args.eval_env:
+        if args.eval_env not in ENV_DIMS:
+            raise ValueError(f"unknown --eval-env {args.eval_env!r}; known envs: {', '.join(sorted(ENV_DIMS))}")
         return args.eval_env
     if args.env in ENV_OF_DATASET:
         return ENV_OF_DATASET[args.env]
     raise ValueError(f"cannot tell which environment evaluates {args.env!r}: pass --eval-env or --no-eval")
+
+
+def check_eval_env(env_name, dataset, source):
+    """The evaluation env must take the dataset's observations and give its actions."""
+    if env_name is None:
+        return
+    want_obs, want_act = ENV_DIMS[env_name]
+    got_obs, got_act = int(dataset.obs_dim), int(dataset.act_dim)
+    if (got_obs, got_act) != (want_obs, want_act):
+        raise ValueError(f"the evaluation env {env_name!r} has obs_dim={want_obs}, act_dim={want_act} but the "
+                         f"dataset {source} has obs_dim={got_obs}, act_dim={got_act}; pass the env the data "
+                         f"comes from with --eval-env, or --no-eval")
 
 
 def prepare(args):
@@ -112,9 +204,11 @@ def prepare(args):
     train_cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, calib_every=args.calib_every,
                             log_every=args.log_every).validate()
     chunk = resolve_chunk(args)
-    algo_cfg = agents.get_config(args.algo, **parse_overrides(args.set)).validate()
+    preset = agents.get_config(args.algo)
+    algo_cfg = agents.get_config(args.algo, **parse_overrides(args.set, preset)).validate()
     env_name = eval_env_of(args)
     dataset = load_dataset(args.env)
+    check_eval_env(env_name, dataset, args.env)
     data = split_by_episode(dataset, calib_ratio=args.calib_ratio, seed=args.split_seed)
     data = OfflineData(*(Dataset(*(np.asarray(x) for x in d)) for d in data))
     stats = (normalization.fit(data.train) if getattr(algo_cfg, "normalize_states", False)
@@ -155,37 +249,43 @@ def check_resume_config(run_dir, config):
 
 
 class CsvLog:
-    """Append-only CSV whose header is fixed by its first row; rows beyond a step can be dropped
-    (on resume, anything written after the last checkpoint is discarded and redone)."""
+    """CSV log whose header is fixed by its first row; rows beyond a step can be dropped (on resume,
+    anything written after the last checkpoint is discarded and redone). Every change rewrites the
+    whole file atomically, so a kill mid-write leaves the previous version, never a torn last row."""
 
     def __init__(self, path):
         self.path = path
 
-    def truncate_after(self, step):
+    def _read(self):
         if not os.path.exists(self.path):
-            return
+            return None, []
         with open(self.path, newline="") as f:
-            rows = list(csv.DictReader(f))
+            reader = csv.DictReader(f)
+            return reader.fieldnames, list(reader)
+
+    def steps(self) -> set[int]:
+        return {int(r["step"]) for r in self._read()[1]}
+
+    def truncate_after(self, step):
+        fields, rows = self._read()
+        if fields is None:
+            return
         keep = [r for r in rows if int(r["step"]) <= step]
-        self._write(keep, "w")
+        if not keep:
+            os.remove(self.path)
+            return
+        self._rewrite(fields, keep)
 
     def append(self, rows):
-        self._write(rows, "a")
-
-    def _write(self, rows, mode):
         if not rows:
-            if mode == "w" and os.path.exists(self.path):
-                os.remove(self.path)
             return
-        exists = os.path.exists(self.path) and mode == "a"
-        fields = list(rows[0].keys())
-        if exists:
-            with open(self.path, newline="") as f:
-                fields = next(csv.reader(f))
-        with open(self.path, mode, newline="") as f:
+        fields, old = self._read()
+        self._rewrite(fields or list(rows[0].keys()), old + list(rows))
+
+    def _rewrite(self, fields, rows):
+        with atomic_open(self.path, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-            if not exists:
-                writer.writeheader()
+            writer.writeheader()
             writer.writerows(rows)
 
 
@@ -207,7 +307,21 @@ def check_finite(metrics, step):
         if key in metrics and not np.all(np.isfinite(np.asarray(metrics[key]))):
             bad = np.where(~np.isfinite(np.asarray(metrics[key])))
             raise RunDiverged(f"non-finite {key} in the chunk ending at update {step} (seed(s) "
-                              f"{sorted(set(bad[0].tolist()))}); the last good checkpoint is kept")
+                              f"{sorted(set(bad[0].tolist()))})")
+
+
+def build_programs(trainer, blocks_per_chunk):
+    """The two compiled programs of a run (compiled on first call): init over seed keys, one chunk."""
+    init = jax.jit(jax.vmap(trainer.init))
+    run_chunk = jax.jit(jax.vmap(lambda s, d: trainer.run_blocks(s, d, blocks_per_chunk), in_axes=(0, None)))
+    return init, run_chunk
+
+
+def on_disk_after_divergence(ckpt) -> str:
+    step = ckpt.latest_step()
+    if step is None:
+        return "no checkpoint was written (the first chunk diverged), so there is nothing to resume from"
+    return f"the last good checkpoint on disk is that of update {step} ({ckpt.step_path(step)})"
 
 
 def main(argv=None):
@@ -223,33 +337,55 @@ def main(argv=None):
     os.makedirs(run_dir, exist_ok=True)
     config = run_config_dict(args, train_cfg, algo_cfg, chunk, data)
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    try:
+        return _run(args, run_dir, config, ckpt, train_cfg, chunk, env_name, data, stats, agent)
+    finally:
+        ckpt.close()
+
+
+def _run(args, run_dir, config, ckpt, train_cfg, chunk, env_name, data, stats, agent):
     metrics_log, eval_log = CsvLog(os.path.join(run_dir, "metrics.csv")), CsvLog(os.path.join(run_dir, "eval.csv"))
+    resuming = ckpt.latest_step() is not None
+    if resuming and not args.resume:
+        print(f"error: {run_dir} already holds a run; pass --resume or another --run-dir", file=sys.stderr)
+        return 2
+    if resuming:
+        try:
+            check_resume_config(run_dir, config)
+        except (ValueError, OSError) as err:  # a changed config, or config.json missing / unreadable
+            print(f"error: {err}", file=sys.stderr)
+            return 2
 
     trainer = make_trainer(agent, train_cfg)
-    blocks_per_chunk = chunk // train_cfg.log_every
-    init = jax.jit(jax.vmap(trainer.init))
-    run_chunk = jax.jit(jax.vmap(lambda s, d: trainer.run_blocks(s, d, blocks_per_chunk), in_axes=(0, None)))
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seed, args.seed + args.seeds))
-    state = init(keys)
-    data_dev = jax.device_put(data)
-
-    done = 0
-    if args.resume and ckpt.latest_step() is not None:
-        check_resume_config(run_dir, config)
-        done = ckpt.latest_step()
-        state = ckpt.restore(state)
+    state, done = None, 0
+    if resuming:
+        # the template is abstract (shapes and dtypes only): nothing is compiled before the restore
+        like = jax.eval_shape(jax.vmap(trainer.init), keys)
+        try:
+            done, state, skipped = ckpt.restore_newest(like)
+        except NoReadableCheckpoint as err:
+            print(f"error: {err}. Nothing was changed; start a new run with another --run-dir (or without "
+                  f"--resume after moving {ckpt.directory} away)", file=sys.stderr)
+            return 2
+        for bad in skipped:
+            moved = ckpt.set_aside(bad.step)
+            print(f"skipping the checkpoint of update {bad.step}, which does not restore ({bad.reason}); "
+                  f"kept as {moved}")
         metrics_log.truncate_after(done)
         eval_log.truncate_after(done)
         print(f"resuming {run_dir} from update {done}")
     else:
-        if ckpt.latest_step() is not None:
-            print(f"error: {run_dir} already holds a run; pass --resume or another --run-dir", file=sys.stderr)
-            return 2
         for log in (metrics_log, eval_log):
             log.truncate_after(-1)
-    with open(os.path.join(run_dir, "config.json"), "w") as f:
-        json.dump(config, f, indent=2)
-    np.savez(os.path.join(run_dir, "obs_normalization.npz"), mean=stats.mean, std=stats.std)
+    atomic_write_json(os.path.join(run_dir, "config.json"), config)
+    with atomic_open(os.path.join(run_dir, "obs_normalization.npz"), "wb") as f:
+        np.savez(f, mean=stats.mean, std=stats.std)
+
+    init, run_chunk = build_programs(trainer, chunk // train_cfg.log_every)
+    if state is None:
+        state = init(keys)
+    data_dev = jax.device_put(data)
 
     policy = normalization.wrap_policy(agent.policy, stats)
     eval_every = args.eval_every or max(chunk, (args.steps // 5) // chunk * chunk)
@@ -260,7 +396,14 @@ def main(argv=None):
             return None
         from cac_jax.evaluate import evaluate_seeds
         params = jax.vmap(agent.policy_params)(state.agent)
-        result = evaluate_seeds(policy, params, env_name, args.eval_episodes, eval_key, backend=args.eval_backend)
+        try:
+            result = evaluate_seeds(policy, params, env_name, args.eval_episodes, eval_key,
+                                    backend=args.eval_backend)
+        except Exception:
+            # the traceback that follows is the evaluation's; the training it evaluated is on disk
+            print(f"error: the evaluation at update {step} failed; the checkpoint of update {step} is saved, "
+                  f"so after fixing the cause --resume evaluates it and continues", file=sys.stderr)
+            raise
         rows = [{"step": step, "seed": s, "return_mean": float(result.mean_return[s]),
                  "return_std": float(result.std_return[s]), "normalized_score": float(result.normalized_mean[s])}
                 for s in range(args.seeds)]
@@ -269,6 +412,8 @@ def main(argv=None):
 
     chunks_run = 0
     last_eval = None
+    if resuming and done % eval_every == 0 and done < args.steps and done not in eval_log.steps():
+        last_eval = evaluate_now(done)  # a run stopped between its checkpoint and that evaluation
     with tqdm(total=args.steps, initial=done, unit="upd", unit_scale=True, desc=f"{args.algo} x{args.seeds}",
               dynamic_ncols=True) as bar:
         while done < args.steps:
@@ -281,14 +426,14 @@ def main(argv=None):
             try:
                 check_finite(metrics, step)
             except RunDiverged as err:
-                print(f"error: {err}", file=sys.stderr)
+                print(f"error: {err}; {on_disk_after_divergence(ckpt)}", file=sys.stderr)
                 return 3
             state, done = new_state, step
             metrics_log.append(metric_rows(metrics))
+            ckpt.save(done, state)  # before evaluating: a failing evaluation loses no training
+            chunks_run += 1
             if done % eval_every == 0 or done == args.steps:
                 last_eval = evaluate_now(done)
-            ckpt.save(done, state)
-            chunks_run += 1
             bar.update(chunk)
             postfix = {"q_alpha": float(np.mean(metrics["q_alpha"][:, -1]))} if "q_alpha" in metrics else {}
             if last_eval is not None:
@@ -306,10 +451,8 @@ def main(argv=None):
                        return_mean=float(np.mean(last_eval.mean_return)))
         print(f"final D4RL-normalised score on {env_name}: {scores.mean():.1f} +- {scores.std():.1f} "
               f"over {args.seeds} seed(s) x {args.eval_episodes} episodes")
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=2)
+    atomic_write_json(os.path.join(run_dir, "summary.json"), summary)
     plots = plot_run(run_dir)
-    ckpt.close()
     print(f"run directory: {run_dir} ({', '.join(os.path.basename(p) for p in plots)})")
     return 0
 
