@@ -3,9 +3,13 @@
     python -m experiments.train --env hopper-medium --algo csac --seeds 4 --steps 100000
 
 The driver runs the trainer's scan body in chunks (`--chunk` updates each, one compiled program
-reused for every chunk): a progress bar with ETA, periodic evaluation, an orbax checkpoint per
-chunk, `--resume` from the last one. The run directory holds config.json, metrics.csv, eval.csv,
-summary.json, the checkpoints and PNG plots.
+reused for every chunk): a progress bar with ETA, an orbax checkpoint per chunk, then periodic
+evaluation (after the checkpoint, so a failing evaluation loses no training), `--resume` from the
+newest checkpoint that restores (an unreadable one is reported and kept as '<step>.unreadable').
+The run directory holds config.json, metrics.csv, eval.csv, summary.json, obs_normalization.npz,
+the checkpoints and PNG plots; every file is written under a temporary name and renamed.
+
+Exit status: 0 done (or stopped as asked), 2 bad input (a message, nothing compiled), 3 diverged.
 """
 from __future__ import annotations
 
@@ -148,7 +152,9 @@ def build_parser():
                    help="updates per compiled chunk (multiple of --log-every; default ~steps/20)")
     p.add_argument("--calib-ratio", type=float, default=0.1, help="fraction of transitions held out, by episode")
     p.add_argument("--split-seed", type=int, default=0)
-    p.add_argument("--set", action="append", metavar="FIELD=VALUE", help="override an algorithm config field")
+    p.add_argument("--set", action="append", metavar="FIELD=VALUE",
+                   help="override an algorithm config field, parsed by its type: alpha=0.2, hidden=64,64, "
+                        "value_scaling=false, calib_batch=None")
     p.add_argument("--eval-every", type=int, default=None, help="updates between evaluations (default: 5 per run)")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--eval-backend", default="auto", choices=("auto", "mjx", "gym"))
