@@ -32,6 +32,15 @@ case $stage in
     sweep --env hopper-medium --algo csac --seeds 2 --steps 100000 --eval-every 50000 \
       --set alpha_q_mode=cql --axis alpha_q=1,10 --tag hopper-csac-cql
     ;;
+  compare-hopper-100k)
+    # one call: the csac-lcb grid beside CQL-tuned, IQL and Algorithm 1, same machine and data
+    data hopper-medium
+    sweep --env hopper-medium --algo csac-lcb --seeds 4 --steps 100000 --eval-every 50000 \
+      --axis target_pessimism=1,3 --axis bc_weight=0,0.25 --policy-coverage-episodes 16 --tag hopper-medium-csac-lcb-100k
+    sweep --env hopper-medium --algo cql-tuned --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-cql-tuned-100k
+    sweep --env hopper-medium --algo iql --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-iql-100k
+    sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-csac-100k
+    ;;
   final-hopper|final-walker2d)
     env=${stage#final-}-medium
     data "$env"
