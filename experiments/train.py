@@ -33,12 +33,12 @@ from tqdm.auto import tqdm
 from cac_jax import agents, normalization
 from cac_jax.checkpoint import Checkpointer, NoReadableCheckpoint
 from cac_jax.io import atomic_open, atomic_write_json
-from cac_jax.data import load_dataset, split_by_episode
+from cac_jax.run import build_run
+from cac_jax.data import load_dataset
 from cac_jax.data.identity import check_same_dataset, dataset_record
 from cac_jax.data.registry import ENV_OF_DATASET
 from cac_jax.data.validate import ENV_DIMS
 from cac_jax.train import RunState, TrainConfig, make_trainer, validate_data
-from cac_jax.types import Dataset, OfflineData
 from experiments.plots import plot_run
 
 # metrics whose non-finiteness means the run diverged
@@ -215,22 +215,8 @@ def prepare(args):
     env_name = eval_env_of(args)
     dataset = load_dataset(args.env)
     check_eval_env(env_name, dataset, args.env)
-    data = split_by_episode(dataset, calib_ratio=args.calib_ratio, seed=args.split_seed)
-    data = OfflineData(*(Dataset(*(np.asarray(x) for x in d)) for d in data))
-    stats = (normalization.fit(data.train) if getattr(algo_cfg, "normalize_states", False)
-             else normalization.identity(data.train.obs_dim))
-    data = normalization.normalise(data, stats)
-    if getattr(algo_cfg, "normalize_rewards", False):
-        # IQL's (and CORL's hopper CQL's) reward scale: 1000 / (max - min episode return) of the train split
-        from cac_jax.agents.common import return_range_reward_scale
-        scale = return_range_reward_scale(data.train)
-        data = OfflineData(*(d._replace(rewards=(np.asarray(d.rewards) * scale).astype(np.float32)) for d in data))
-    if args.algo == "csac-group":
-        # its groups (k-means on the training split, or action orthants) are fitted before compiling
-        from cac_jax.agents import csac_group
-        agent = csac_group.make(algo_cfg, data.train.obs_dim, data.train.act_dim, train_data=data.train)
-    else:
-        agent = agents.make_agent(args.algo, data.train.obs_dim, data.train.act_dim, config=algo_cfg)
+    run = build_run(args.algo, algo_cfg, dataset, calib_ratio=args.calib_ratio, split_seed=args.split_seed)
+    agent, data, stats = run.agent, run.data, run.obs_stats
     validate_data(agent, train_cfg, data)
     return train_cfg, chunk, algo_cfg, env_name, data, stats, agent
 
