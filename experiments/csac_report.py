@@ -108,14 +108,17 @@ def final_table(sweeps, results_dir):
     curves = defaultdict(list)
     for tag, s in sorted(finals.items()):
         m = FINAL_TAG.match(tag)
-        cell = s["summary"]["cells"][0]
-        lines.append(f"| {m['env']} | {m['algo']} | {s['summary']['steps']:,} | {cell['seeds']} | "
-                     f"{fmt(cell['score_mean'])} ± {fmt(cell['score_std'])} | [{fmt(cell['ci95_low'])}, "
-                     f"{fmt(cell['ci95_high'])}] | {', '.join(fmt(x) for x in cell['scores'])} | "
-                     f"{s['summary']['device']}, {s['summary']['date']} |")
-        c = curves_by_cell(s["eval"], [], "step", "normalized_score").get(())
-        if c is not None:
-            curves[m["env"]].append((m["algo"],) + c)
+        axes = list(s["summary"]["axes"])
+        by_cell = curves_by_cell(s["eval"], axes, "step", "normalized_score")
+        for cell in s["summary"]["cells"]:
+            key = tuple(float(cell[a]) for a in axes)
+            name = m["algo"] + (f" ({cell_label(axes, key)})" if axes else "")
+            lines.append(f"| {m['env']} | {name} | {s['summary']['steps']:,} | {cell['seeds']} | "
+                         f"{fmt(cell['score_mean'])} ± {fmt(cell['score_std'])} | [{fmt(cell['ci95_low'])}, "
+                         f"{fmt(cell['ci95_high'])}] | {', '.join(fmt(x) for x in cell['scores'])} | "
+                         f"{s['summary']['device']}, {s['summary']['date']} |")
+            if key in by_cell:
+                curves[m["env"]].append((name,) + by_cell[key])
     pngs = []
     for env, series in sorted(curves.items()):
         pngs.append(plot_curves(os.path.join(results_dir, f"csac_curves_{env}.png"), f"{env}: D4RL-normalised score "
@@ -135,6 +138,12 @@ def coverage_lines(finals):
         out.append(f"- {tag}: mean held-out coverage per seed {runs} over {cov['splits']} random halvings "
                    f"({cov['n_calibration']:,} calibration / {cov['n_test']:,} test rows; target band "
                    f"[{band[0]:.4f}, {band[1]:.4f}), split-to-split std {np.mean(cov['split_std_per_run']):.4f})")
+        for row in s["summary"].get("policy_coverage", []):
+            out.append(f"  - run {row['run']}: at the policy's own actions ({row['points']:,} points, mean episode "
+                       f"length {row['mean_episode_length']:.0f}): interval covers the Monte Carlo return "
+                       f"{row['cover_mc_return']:.3f}, L <= return {row['lower_below_return']:.3f}, covers the "
+                       f"one-step target {row['cover_one_step_target']:.3f}; mean MC return {row['mc_return_mean']:.1f}, "
+                       f"interval midpoint {row['q_mid_mean']:.1f}")
     return out
 
 
