@@ -3,8 +3,8 @@
     python -m experiments.csac_report --sweeps results/sweeps --results results
 
 Each sweep directory is one `experiments.sweep` output (config.json, summary.json, eval.csv,
-metrics.csv). Final comparison sweeps are tagged `<dataset>-<algo>-<steps>k`; everything else is a
-diagnosis / exploration grid. Nothing is typed by hand: every number comes from those files, and
+metrics.csv). Comparison sweeps are tagged `<dataset>-<algo>-<steps>k` and go into the
+score table; every sweep gets a diagnosis section (the critic's statistics at the last step). Nothing is typed by hand: every number comes from those files, and
 a sweep that has not run is listed as "not run".
 """
 from __future__ import annotations
@@ -79,7 +79,7 @@ def plot_curves(path, title, series, ylabel, hline=None, hline_label=None):
     import matplotlib.pyplot as plt
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
     for label, x, mean, lo, hi in series:
-        ax.plot(x, mean, label=label)
+        ax.plot(x, mean, marker="o", label=label)
         ax.fill_between(x, lo, hi, alpha=0.2)
     if hline is not None:
         ax.axhline(hline, color="k", ls="--", lw=1, label=hline_label)
@@ -137,7 +137,7 @@ def coverage_lines(finals):
         runs = ", ".join(f"{c:.4f}" for c in cov["mean_coverage_per_run"])
         out.append(f"- {tag}: mean held-out coverage per seed {runs} over {cov['splits']} random halvings "
                    f"({cov['n_calibration']:,} calibration / {cov['n_test']:,} test rows; target band "
-                   f"[{band[0]:.4f}, {band[1]:.4f}), split-to-split std {np.mean(cov['split_std_per_run']):.4f})")
+                   f"[{band[0]:.5f}, {band[1]:.5f}), split-to-split std {np.mean(cov['split_std_per_run']):.4f})")
         for row in s["summary"].get("policy_coverage", []):
             out.append(f"  - run {row['run']}: at the policy's own actions ({row['points']:,} points, mean episode "
                        f"length {row['mean_episode_length']:.0f}): interval covers the Monte Carlo return "
@@ -150,8 +150,6 @@ def coverage_lines(finals):
 def diagnosis(sweeps, results_dir):
     body = []
     for tag, s in sorted(sweeps.items()):
-        if FINAL_TAG.match(tag):
-            continue
         summ = s["summary"]
         axes = list(summ["axes"])
         mc = summ.get("data_mc_return_mean")

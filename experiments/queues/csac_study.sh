@@ -3,6 +3,8 @@
 #   bash experiments/queues/csac_study.sh explore-hopper     # Algorithm 1 readings + csac-lcb grid, 100k
 #   bash experiments/queues/csac_study.sh final-hopper       # csac-lcb vs IQL vs CQL-tuned, 300k x 4 seeds
 #   bash experiments/queues/csac_study.sh final-walker2d
+#   bash experiments/queues/csac_study.sh compare-hopper-100k  # one call: csac-lcb grid + CQL-tuned, IQL, csac
+#   bash experiments/queues/csac_study.sh next-hopper-100k     # target pessimism x diversity + baselines
 # Results go to $OUT (or results/sweeps) as each sweep finishes; datasets are made with the card's
 # recipe (Gymnasium, numpy policy) and checked against the card's content hash, so they are the
 # same bytes as on any other machine. LCB_SET (e.g. "--set actor_lr=3e-4") fixes the csac-lcb
@@ -40,6 +42,15 @@ case $stage in
     sweep --env hopper-medium --algo cql-tuned --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-cql-tuned-100k
     sweep --env hopper-medium --algo iql --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-iql-100k
     sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-csac-100k
+    ;;
+  next-hopper-100k)
+    # the next candidates (results/csac.md): stronger target pessimism and EDAC's diversity term,
+    # then the same-data baselines that did not fit the first call
+    data hopper-medium
+    sweep --env hopper-medium --algo csac-lcb --seeds 4 --steps 100000 --eval-every 50000 \
+      --axis target_pessimism=3,10 --axis diversity_weight=0,1 --policy-coverage-episodes 16 --tag hopper-medium-csac-lcb-div-100k
+    sweep --env hopper-medium --algo cql-tuned --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-cql-tuned-100k
+    sweep --env hopper-medium --algo iql --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-iql-100k
     ;;
   final-hopper|final-walker2d)
     env=${stage#final-}-medium
