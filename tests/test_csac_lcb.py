@@ -157,3 +157,34 @@ def test_config_and_grid_errors_name_the_field():
         sharding.check_grid("csac-lcb", None, sharding.grid(bc_weight=[0.0, -1.0]), 1000)
     with pytest.raises(ValueError, match="cannot sweep"):
         sharding.check_grid("csac-lcb", None, sharding.grid(num_critics=[2.0, 3.0]), 1000)
+
+
+def test_pairwise_cosine_by_hand_and_action_gradients_match_jacobian():
+    # g1 = (1, 0), g2 = (0, 1), g3 = (1, 1): cos(1,2) = 0, cos(1,3) = cos(2,3) = 1/sqrt(2);
+    # sum over ordered pairs i != j = 2 * sqrt(2), divided by N - 1 = 2 -> sqrt(2)
+    grads = jnp.array([[[1.0, 0.0]], [[0.0, 1.0]], [[1.0, 1.0]]])  # [N=3, B=1, A=2]
+    np.testing.assert_allclose(float(csac_lcb.pairwise_cosine(grads)), math.sqrt(2.0), rtol=1e-6)
+    cfg = csac_lcb.CSACLCBConfig(**TINY)
+    nets = csac_lcb.make_networks(cfg, 11, 3)
+    params = nets.critic.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (4, 11))
+    act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(2), (4, 3)))
+    got = csac_lcb.action_gradients(nets, params, obs, act)  # [3, 4, 3]
+    for b in range(4):
+        jac = jax.jacobian(lambda a: nets.critic.apply(params, obs[b:b + 1], a[None])[:, 0])(act[b])  # [N, A]
+        np.testing.assert_allclose(np.asarray(got[:, b]), np.asarray(jac), rtol=1e-5, atol=1e-6)
+
+
+def test_diversity_term_lowers_the_members_gradient_similarity():
+    data = tiny_data()
+    sims = []
+    for weight in (0.0, 50.0):
+        cfg = agents.get_config("csac-lcb", **TINY, diversity_weight=weight)
+        agent = agents.make_agent("csac-lcb", 11, 3, config=cfg)
+        nets = csac_lcb.make_networks(cfg, 11, 3)
+        state, _ = jax.jit(make_trainer(agent, TrainConfig(steps=200, batch_size=32, calib_every=20,
+                                                           log_every=100)).train)(jax.random.PRNGKey(0), data)
+        d = data.train
+        sims.append(float(csac_lcb.pairwise_cosine(csac_lcb.action_gradients(
+            nets, state.agent.critic.params, jnp.asarray(d.observations[:256]), jnp.asarray(d.actions[:256])))))
+    assert sims[1] < sims[0] - 0.1

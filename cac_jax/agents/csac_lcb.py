@@ -27,6 +27,11 @@ ensemble and its *scale* from split-conformal calibration:
   With y free of q_hat, the interval [m - q_hat sigma, m + q_hat sigma] covers the very target
   the critics learn, on held-out data, at level 1 - alpha.
 
+Optional ensemble diversity (`diversity_weight`, EDAC's term, off by default): + weight * the mean
+pairwise cosine similarity of the members' action-gradients grad_a Q_i(s, a) at data points, which
+pushes members to disagree off the data (measured: without it the spread at the policy's actions is
+only ~1.5x the spread at the data's, too little for the lower bound to hold the actor back).
+
 Optional behaviour-cloning anchor (`bc_weight`, off by default): + bc_weight * mean ||tanh(mu(s)) -
 a_data||^2 in the actor loss, for comparison with TD3+BC-style regularisation.
 
@@ -64,6 +69,7 @@ class CSACLCBConfig:
     init_q_hat: the coefficient used before the first calibration.
     q_hat_max: optional cap on the calibrated coefficient (None = none).
     target_pessimism: kappa of the critic target m' - kappa sigma' (fixed; see the module docstring).
+    diversity_weight: weight of the action-gradient similarity penalty in the critic loss (0 = off).
     calib_batch: held-out rows scored per calibration, drawn without replacement (None = all).
     bc_weight: weight of the optional behaviour-cloning term in the actor loss.
     init_entropy / autotune_entropy / target_entropy / entropy_lr: SAC's temperature eta
@@ -87,6 +93,7 @@ class CSACLCBConfig:
     init_q_hat: float = 1.0
     q_hat_max: Optional[float] = None
     target_pessimism: float = 1.0
+    diversity_weight: float = 0.0
     calib_batch: Optional[int] = 10_000
     bc_weight: float = 0.0
     init_entropy: float = 1.0
@@ -103,6 +110,8 @@ class CSACLCBConfig:
             raise ValueError(f"csac-lcb config field 'score_eps' must be positive, got {self.score_eps}")
         if self.target_pessimism < 0.0:
             raise ValueError(f"csac-lcb config field 'target_pessimism' must be >= 0, got {self.target_pessimism}")
+        if self.diversity_weight < 0.0:
+            raise ValueError(f"csac-lcb config field 'diversity_weight' must be >= 0, got {self.diversity_weight}")
         if self.bc_weight < 0.0:
             raise ValueError(f"csac-lcb config field 'bc_weight' must be >= 0, got {self.bc_weight}")
         if self.q_hat_max is not None and not self.q_hat_max > 0.0:
@@ -189,16 +198,40 @@ def critic_target(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transi
     return jax.lax.stop_gradient(batch.rewards + cfg.gamma * (1.0 - batch.terminals) * next_lower)
 
 
+def action_gradients(nets: Nets, critic_params, obs, act):
+    """grad_a Q_i(s_b, a_b) for every member i and point b. obs [B, O], act [B, A] -> [N, B, A]."""
+    def one_member(member_params):
+        single = jax.tree.map(lambda x: x[None], member_params)
+        return jax.grad(lambda a: jnp.sum(nets.critic.apply(single, obs, a)[0]))(act)
+
+    return jax.vmap(one_member)(critic_params)
+
+
+def pairwise_cosine(grads, eps: float = 1e-8):
+    """mean_b (1 / (N - 1)) sum_{i != j} cos(g_ib, g_jb), EDAC's ensemble similarity. [N, B, A] -> scalar."""
+    unit = grads / (jnp.linalg.norm(grads, axis=-1, keepdims=True) + eps)
+    gram = jnp.einsum("ibk,jbk->bij", unit, unit)
+    n = grads.shape[0]
+    off_diagonal = jnp.sum(gram, axis=(1, 2)) - jnp.trace(gram, axis1=1, axis2=2)
+    return jnp.mean(off_diagonal) / (n - 1)
+
+
 def critic_update(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, key):
-    """Every member regresses on the shared target y: loss = sum_i mean_b (Q_i(s, a) - y)^2."""
+    """Every member regresses on the shared target y: loss = sum_i mean_b (Q_i(s, a) - y)^2
+    (+ diversity_weight * pairwise_cosine of the action-gradients when on)."""
     y = critic_target(cfg, nets, state, batch, key)
 
     def loss_fn(params):
         q = nets.critic.apply(params, batch.observations, batch.actions)  # [N, B]
         loss = jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
         mean, std = ensemble_mean_std(q)
-        return loss, {"critic_loss": loss, "q_mean": jnp.mean(mean), "q_std": jnp.std(mean),
-                      "sigma_data": jnp.mean(std), "target_mean": jnp.mean(y)}
+        aux = {"critic_loss": loss, "q_mean": jnp.mean(mean), "q_std": jnp.std(mean),
+               "sigma_data": jnp.mean(std), "target_mean": jnp.mean(y)}
+        if not (isinstance(cfg.diversity_weight, (int, float)) and cfg.diversity_weight == 0.0):
+            similarity = pairwise_cosine(action_gradients(nets, params, batch.observations, batch.actions))
+            loss = loss + cfg.diversity_weight * similarity
+            aux["grad_similarity"] = similarity
+        return loss, aux
 
     critic, _, aux = common.gradient_step(optimisers(cfg)["critic"], state.critic, loss_fn)
     return state._replace(critic=critic), aux
