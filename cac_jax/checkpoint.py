@@ -139,16 +139,3 @@ class Checkpointer:
     def close(self):
         self._manager.close()
 
-
-def save_params(path: str, params) -> None:
-    """Save one pytree (e.g. the final policy parameters) to its own checkpoint directory."""
-    ckpt = ocp.StandardCheckpointer()
-    ckpt.save(os.path.abspath(path), params, force=True)
-    ckpt.wait_until_finished()
-
-
-def load_params(path: str, like=None):
-    ckpt = ocp.StandardCheckpointer()
-    if like is None:
-        return ckpt.restore(os.path.abspath(path))
-    return ckpt.restore(os.path.abspath(path), jax.tree.map(ocp.utils.to_shape_dtype_struct, like))

@@ -157,12 +157,6 @@ def _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version, de
     return _MJX_CACHE[cache_key]
 
 
-def clear_cache():
-    """Forget the compiled rollouts and policies (e.g. after many distinct policies)."""
-    _MJX_CACHE.clear()
-    _POLICY_CACHE.clear()
-
-
 # --- Gym backend ------------------------------------------------------------------------------
 
 _POLICY_CACHE: dict = {}

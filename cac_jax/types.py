@@ -58,10 +58,6 @@ class Dataset(NamedTuple):
     def act_dim(self) -> int:
         return int(self.actions.shape[-1])
 
-    def transitions(self) -> Transition:
-        return Transition(self.observations, self.actions, self.rewards,
-                          self.next_observations, self.terminals)
-
 
 class OfflineData(NamedTuple):
     """The two disjoint splits a run consumes: `train` is sampled for updates, `calib` only for

@@ -318,10 +318,7 @@ def run_mujoco_corners(args, out_dir: Path):
     rows, trace_examples = [], {}
     make_env = lambda: make_gym_env(env_name, max_episode_steps=max_steps)
     official = {}
-    try:
-        from cac_jax.evaluate import evaluate_seeds
-    except ImportError:  # the evaluation module is optional for this code path
-        evaluate_seeds = None
+    from cac_jax.evaluate import evaluate_seeds
     for agent, rule in VARIANTS:
         tools, state, _, _ = trained[agent]
         params = decision_params(tools, state, rule)
@@ -334,7 +331,7 @@ def run_mujoco_corners(args, out_dir: Path):
             row["normalized_score"] = float(np.mean(normalized_score(env_name, m["return"][s])))
             rows.append(row)
         trace_examples[(agent, rule)] = tr.actions[0, 0, :, 0], tr.valid[0, 0]
-        if evaluate_seeds is not None and not uses_memory(rule):
+        if not uses_memory(rule):
             policy = normalization.wrap_policy(tools.agent.policy, stats)
             res = evaluate_seeds(policy, params, env_name, episodes, jax.random.PRNGKey(50_000),
                                  backend=args.backend, max_steps=max_steps)

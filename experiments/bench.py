@@ -594,16 +594,7 @@ def main(argv=None):
             save()
 
     def run_eval():
-        try:
-            import cac_jax.evaluate  # noqa: F401
-            have_eval = True
-        except ImportError as error:
-            have_eval = False
-            results["notes"].append(f"evaluation skipped: cac_jax.evaluate not importable ({error})")
         for episodes in args.eval_episodes:
-            if not have_eval:
-                results["eval"][str(episodes)] = {"skipped": "cac_jax.evaluate missing"}
-                continue
             m = attempt(f"eval x{episodes}", lambda: bench_eval(episodes, args.eval_max_steps, args.eval_repeats))
             results["eval"][str(episodes)] = m
             if "warm_s" in m:
@@ -615,11 +606,7 @@ def main(argv=None):
                                     "(1,000 episodes x 1000 steps) is not measured by this run.")
 
     def run_env_steps():
-        try:
-            import cac_jax.envs  # noqa: F401
-            m = attempt("env steps", lambda: bench_env_steps(args.gen_envs, args.gen_steps, args.repeats))
-        except ImportError as error:
-            m = {"skipped": f"cac_jax.envs missing ({error})"}
+        m = attempt("env steps", lambda: bench_env_steps(args.gen_envs, args.gen_steps, args.repeats))
         results["env_steps"] = m
         if "env_steps_per_s" in m:
             clock.log(f"env steps: {m['env_steps_per_s']:,.0f}/s ({args.gen_envs} envs, compile {m['compile_s']:.1f}s)")

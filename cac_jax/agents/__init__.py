@@ -27,15 +27,8 @@ ALGORITHMS = {
 
 
 def available() -> list[str]:
-    """Registry names whose module is importable in this installation."""
-    names = []
-    for name, module in ALGORITHMS.items():
-        try:
-            importlib.import_module(f"cac_jax.agents.{module}")
-        except ModuleNotFoundError:
-            continue
-        names.append(name)
-    return names
+    """Every registry name (all their modules ship with the package)."""
+    return list(ALGORITHMS)
 
 
 def get_config(name: str, **overrides):
