@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from cac_jax.types import Dataset, Transition
+from cac_jax.types import Agent, Dataset, Transition
 
 
 def check_gamma_tau(algo: str, cfg) -> None:
@@ -118,3 +118,24 @@ def return_range_reward_scale(dataset: Dataset, max_episode_steps: int = 1000) -
         raise ValueError("dataset: every episode has the same return; the return-range reward scale "
                          "is undefined (set normalize_rewards=False)")
     return float(max_episode_steps) / spread
+
+
+# --- agents with a tanh-Gaussian actor ----------------------------------------------------------
+
+
+def conformal_actor_critic_agent(name: str, module, cfg, obs_dim: int, act_dim: int, validate: bool = True) -> Agent:
+    """The `Agent` of a module that exposes make_networks(cfg, obs_dim, act_dim) (with an `actor`
+    tanh-Gaussian head), init_state(cfg, nets, key), update(cfg, nets, state, batch, key),
+    calibration_step(cfg, nets, state, calib, key) and keeps its actor in `state.actor`.
+    validate=False skips `cfg.validate()` (a grid whose numeric fields are traced)."""
+    from cac_jax.agents import sac
+    if validate:
+        cfg = cfg.validate()
+    nets = module.make_networks(cfg, obs_dim, act_dim)
+    return Agent(
+        name=name, config=cfg, obs_dim=obs_dim, act_dim=act_dim,
+        init=lambda key: module.init_state(cfg, nets, key),
+        update=lambda state, batch, key: module.update(cfg, nets, state, batch, key),
+        calibrate=lambda state, calib, key: module.calibration_step(cfg, nets, state, calib, key),
+        policy=lambda params, obs, key=None: sac.policy(nets, params, obs, key),
+        policy_params=lambda state: state.actor.params)

@@ -20,6 +20,7 @@ Choices the paper leaves open (docs/design.md section 3):
 from __future__ import annotations
 
 import dataclasses
+import sys
 from typing import NamedTuple, Optional
 
 import jax
@@ -222,29 +223,18 @@ def update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key
 
 
 def policy(nets: Nets, params, obs, key=None):
-    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A]."""
-    mean, log_std = nets.actor.apply(params, obs)
-    if key is None:
-        return jnp.tanh(mean)
-    return networks.sample_tanh_gaussian(key, mean, log_std)[0]
+    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A] (SAC's actor)."""
+    return sac.policy(nets, params, obs, key)
 
 
 def make(config: Optional[CSACConfig] = None, obs_dim: int = None, act_dim: int = None,
          validate: bool = True) -> Agent:
-    """Conformal SAC as an `Agent`: init(key), update(state, batch, key), calibrate(state, calib, key),
-    policy(params, obs, key=None). validate=False skips the config checks (a grid whose numeric
-    fields are traced; `cac_jax.sharding.check_grid` checks the concrete values first)."""
-    cfg = config or CSACConfig()
-    if validate:
-        cfg = cfg.validate()
-    nets = make_networks(cfg, obs_dim, act_dim)
-    return Agent(
-        name="csac", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
-        init=lambda key: init_state(cfg, nets, key),
-        update=lambda state, batch, key: update(cfg, nets, state, batch, key),
-        calibrate=lambda state, calib, key: calibration_step(cfg, nets, state, calib, key),
-        policy=lambda params, obs, key=None: policy(nets, params, obs, key),
-        policy_params=lambda state: state.actor.params)
+    """Conformal SAC (Algorithm 1) as an `Agent`: init(key), update(state, batch, key),
+    calibrate(state, calib, key), policy(params, obs, key=None). validate=False skips the config
+    checks (a grid whose numeric fields are traced; `cac_jax.sharding.check_grid` checks the
+    concrete values first)."""
+    return common.conformal_actor_critic_agent("csac", sys.modules[__name__], config or CSACConfig(),
+                                               obs_dim, act_dim, validate)
 
 
 PRESETS = {"csac": CSACConfig()}

@@ -46,13 +46,14 @@ Every piece is a pure function: `critic_target`, `critic_update`, `actor_update`
 from __future__ import annotations
 
 import dataclasses
+import sys
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
 from cac_jax import conformal, networks
-from cac_jax.agents import common
+from cac_jax.agents import common, sac
 from cac_jax.agents.common import TrainState
 from cac_jax.types import Agent, Transition
 
@@ -313,28 +314,18 @@ def update(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, k
 
 
 def policy(nets: Nets, params, obs, key=None):
-    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A]."""
-    mean, log_std = nets.actor.apply(params, obs)
-    if key is None:
-        return jnp.tanh(mean)
-    return networks.sample_tanh_gaussian(key, mean, log_std)[0]
+    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A] (SAC's actor)."""
+    return sac.policy(nets, params, obs, key)
 
 
 def make(config: Optional[CSACLCBConfig] = None, obs_dim: int = None, act_dim: int = None,
          validate: bool = True) -> Agent:
-    """The agent. validate=False skips the config checks (a hyperparameter grid whose numeric
-    fields are traced values; the grid checks them itself before compiling)."""
-    cfg = config or CSACLCBConfig()
-    if validate:
-        cfg = cfg.validate()
-    nets = make_networks(cfg, obs_dim, act_dim)
-    return Agent(
-        name="csac-lcb", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
-        init=lambda key: init_state(cfg, nets, key),
-        update=lambda state, batch, key: update(cfg, nets, state, batch, key),
-        calibrate=lambda state, calib, key: calibration_step(cfg, nets, state, calib, key),
-        policy=lambda params, obs, key=None: policy(nets, params, obs, key),
-        policy_params=lambda state: state.actor.params)
+    """Conformal SAC with the (s, a)-dependent lower bound as an `Agent`: init(key), update(state, batch, key),
+    calibrate(state, calib, key), policy(params, obs, key=None). validate=False skips the config
+    checks (a grid whose numeric fields are traced; `cac_jax.sharding.check_grid` checks the
+    concrete values first)."""
+    return common.conformal_actor_critic_agent("csac-lcb", sys.modules[__name__], config or CSACLCBConfig(),
+                                               obs_dim, act_dim, validate)
 
 
 PRESETS = {"csac-lcb": CSACLCBConfig()}
