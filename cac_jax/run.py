@@ -72,3 +72,54 @@ def discounted_returns_to_go(dataset: Dataset, gamma: float) -> np.ndarray:
         running = rewards[t] + gamma * running
         out[t] = running
     return out
+
+
+class ReloadedRun(NamedTuple):
+    """A trained run read back from its directory: `run` (rebuilt exactly as it was trained, by
+    `build_run` from config.json), the run's `config` dict, `state` (its RunState with a leading seed
+    axis [S, ...]) and `step`, the update count of the checkpoint restored."""
+
+    run: BuiltRun
+    config: dict
+    state: Any
+    step: int
+
+
+def config_from_json(algo: str, fields: dict):
+    """The preset of `algo` with the fields a config.json recorded (lists back to tuples)."""
+    import dataclasses
+    base = agents.get_config(algo)
+    valid = {f.name for f in dataclasses.fields(base)}
+    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if k in valid}
+    return dataclasses.replace(base, **clean)
+
+
+def reload_run(run_dir: str, dataset: Dataset = None) -> ReloadedRun:
+    """Rebuild the run in `run_dir` (written by `experiments.train`) and restore its newest readable
+    checkpoint. dataset: the data (default: loaded from the name config.json records; the checkpoint's
+    dataset hash is not re-checked here, `experiments.train --resume` does that)."""
+    import json
+    import os
+
+    import jax
+    import jax.numpy as jnp
+
+    from cac_jax.checkpoint import Checkpointer
+    from cac_jax.data import load_dataset
+    from cac_jax.train import TrainConfig, make_trainer
+
+    with open(os.path.join(run_dir, "config.json")) as f:
+        config = json.load(f)
+    algo_cfg = config_from_json(config["algo"], config["algo_config"])
+    dataset = load_dataset(config["env"]) if dataset is None else dataset
+    run = build_run(config["algo"], algo_cfg, dataset, calib_ratio=config["calib_ratio"],
+                    split_seed=config["split_seed"])
+    trainer = make_trainer(run.agent, TrainConfig(**config["train"]))
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config["seed"], config["seed"] + config["seeds"]))
+    like = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(jax.vmap(trainer.init), keys))
+    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
+    try:
+        step, state, _ = ckpt.restore_newest(like)
+    finally:
+        ckpt.close()
+    return ReloadedRun(run, config, state, int(step))

@@ -320,7 +320,8 @@ class RunArtifacts(NamedTuple):
     """A frozen agent and its data. data: OfflineData as the agent sees it (normalised); stats: the
     observation normalisation (ObsStats); state: one seed's agent state; env_name: e.g. "hopper" or
     None; dataset_file: the hdf5 path (for qpos/qvel starts) or None; qpos/qvel: per-row arrays of
-    the calibration split when known (tiny runs), else None."""
+    the calibration split when known (tiny runs), else None; reward_scale: the factor the run's
+    rewards (and so its Q-values) were multiplied by (1.0 when none)."""
 
     agent: object
     state: object
@@ -331,14 +332,7 @@ class RunArtifacts(NamedTuple):
     calib_qpos: Optional[np.ndarray]
     calib_qvel: Optional[np.ndarray]
     description: str
-
-
-def _config_from_json(algo: str, fields: dict):
-    from cac_jax import agents
-    base = agents.get_config(algo)
-    valid = {f.name for f in dataclasses.fields(base)}
-    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if k in valid}
-    return dataclasses.replace(base, **clean)
+    reward_scale: float = 1.0
 
 
 def make_agent_for(algo: str, config, obs_dim: int, act_dim: int, train=None, allow_unfitted=False):
@@ -353,41 +347,25 @@ def make_agent_for(algo: str, config, obs_dim: int, act_dim: int, train=None, al
 
 def load_run(run_dir: str, seed_index: int = 0, env_name: Optional[str] = None) -> RunArtifacts:
     """A run directory of `experiments.train`: config.json, obs_normalization.npz, checkpoints/.
-    Reproduces the run's split (same dataset, calib_ratio, split_seed) and restores the last checkpoint.
+    Rebuilds the run with `cac_jax.run.reload_run` (same split, normalisation and reward scale as in
+    training) and restores the newest readable checkpoint.
     env_name: the environment of (c) when the dataset name does not say it (a file path)."""
-    from cac_jax import normalization
-    from cac_jax.checkpoint import Checkpointer
     from cac_jax.data import load_dataset, split_by_episode
     from cac_jax.data.paths import dataset_path
     from cac_jax.data.registry import ENV_OF_DATASET
-    from cac_jax.train import TrainConfig, make_trainer
-    from cac_jax.types import Dataset, OfflineData
+    from cac_jax.run import reload_run
 
     with open(os.path.join(run_dir, "config.json")) as f:
         config = json.load(f)
     algo = config["algo"]
-    algo_cfg = _config_from_json(algo, config["algo_config"])
     full = load_dataset(config["env"])
-    data = split_by_episode(full, calib_ratio=config["calib_ratio"], seed=config["split_seed"])
-    data = OfflineData(*(Dataset(*(np.asarray(x) for x in d)) for d in data))
+    reloaded = reload_run(run_dir, dataset=full)
+    agent, data, stats_, step = reloaded.run.agent, reloaded.run.data, reloaded.run.obs_stats, reloaded.step
     # the calibration split's file rows: the same split of a dataset whose observations are row numbers
     numbered = full._replace(observations=np.arange(full.size, dtype=np.float64)[:, None])
     calib_rows = np.asarray(split_by_episode(numbered, calib_ratio=config["calib_ratio"],
                                              seed=config["split_seed"]).calib.observations[:, 0]).astype(np.int64)
-    norm = np.load(os.path.join(run_dir, "obs_normalization.npz"))
-    stats_ = normalization.ObsStats(norm["mean"], norm["std"])
-    data = normalization.normalise(data, stats_)
-    agent = make_agent_for(algo, algo_cfg, data.train.obs_dim, data.train.act_dim, allow_unfitted=True)
-    train_cfg = TrainConfig(**config["train"])
-    trainer = make_trainer(agent, train_cfg)
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(config["seed"], config["seed"] + config["seeds"]))
-    like = jax.eval_shape(jax.vmap(trainer.init), keys)
-    like = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), like)
-    ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
-    step = ckpt.latest_step()
-    run_state = ckpt.restore(like)
-    ckpt.close()
-    state = jax.tree.map(lambda x: x[seed_index], run_state.agent)
+    state = jax.tree.map(lambda x: x[seed_index], reloaded.state.agent)
     env_name = env_name or ENV_OF_DATASET.get(config["env"]) or config.get("eval_env")
     file = str(dataset_path(config["env"])) if config["env"] in ENV_OF_DATASET else (
         config["env"] if str(config["env"]).endswith((".hdf5", ".h5")) else None)
@@ -400,7 +378,8 @@ def load_run(run_dir: str, seed_index: int = 0, env_name: Optional[str] = None) 
                 qpos = np.asarray(f["infos/qpos"][()], np.float32)[calib_rows]
                 qvel = np.asarray(f["infos/qvel"][()], np.float32)[calib_rows]
     return RunArtifacts(agent, state, data, stats_, env_name, file, qpos, qvel,
-                        f"run {run_dir} ({algo}, {config['env']}, seed index {seed_index}, update {step})")
+                        f"run {run_dir} ({algo}, {config['env']}, seed index {seed_index}, update {step})",
+                        reloaded.run.reward_scale)
 
 
 def random_hopper_dataset(num_episodes: int = 60, max_steps: int = 200, seed: int = 0, env_name: str = "hopper"):

@@ -351,7 +351,6 @@ def theorem4_fraction(csac_run_dir: str, cql_run_dir: str, split: str = "calib",
     Returns {"fraction", "points", "q_alpha", "mean_lower_bound", "mean_q_cql", "median_gap"}."""
     import jax
     from cac_jax.agents import sac
-    from cac_jax.agents.common import return_range_reward_scale
     from experiments.coverage import critic_fns, load_run
 
     lo_run = load_run(csac_run_dir, seed_index)
@@ -365,8 +364,7 @@ def theorem4_fraction(csac_run_dir: str, cql_run_dir: str, split: str = "calib",
         raise ValueError(f"the two runs' {split} rows differ: not the same dataset/split")
 
     def scale_of(run):
-        return (return_range_reward_scale(run.data.train)
-                if getattr(run.agent.config, "normalize_rewards", False) else 1.0)
+        return run.reward_scale  # the factor build_run applied to the run's rewards
 
     q1_lo, _ = critic_fns(lo_run.agent)
     nets_cql = sac.make_networks(cql_run.agent.config, cql_run.agent.obs_dim, cql_run.agent.act_dim)

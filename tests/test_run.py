@@ -1,0 +1,64 @@
+"""cac_jax.run: a run is built in one place and reloaded from its directory exactly as trained."""
+import os
+import re
+
+import jax
+import numpy as np
+import pytest
+
+from cac_jax import agents, run as run_lib
+from cac_jax.checkpoint import Checkpointer
+from experiments import train as cli
+from synthetic import random_dataset, write_hdf5
+
+TINY = ["--no-eval", "--seeds", "2", "--steps", "200", "--log-every", "100", "--calib-every", "20",
+        "--chunk", "200", "--batch-size", "32", "--set", "hidden=16,16"]
+
+
+@pytest.fixture(scope="module")
+def toy(tmp_path_factory):
+    d = tmp_path_factory.mktemp("run")
+    data_file = str(write_hdf5(d / "toy.hdf5", random_dataset(num_episodes=30)))
+    dirs = {}
+    for algo, extra in (("csac", []), ("cql-tuned", ["--set", "critic_hidden=16,16", "--set", "normalize_rewards=True"])):
+        dirs[algo] = str(d / algo)
+        assert cli.main(["--env", data_file, "--algo", algo, "--run-dir", dirs[algo], *TINY, *extra]) == 0
+    return data_file, dirs
+
+
+def test_build_run_normalises_with_training_statistics_and_scales_rewards():
+    ds = random_dataset(num_episodes=30)
+    cfg = agents.get_config("cql-tuned", normalize_rewards=True)
+    built = run_lib.build_run("cql-tuned", cfg, ds, calib_ratio=0.2, split_seed=1)
+    obs = np.asarray(built.data.train.observations, np.float64)
+    np.testing.assert_allclose(obs.mean(0), 0.0, atol=1e-4)  # standardised by its own statistics
+    assert built.data.calib.size > 0 and built.data.train.size + built.data.calib.size == ds.size
+    returns = np.bincount(np.unique(np.asarray(built.data.train.episode_ids), return_inverse=True)[1],
+                          weights=np.asarray(built.data.train.rewards, np.float64))
+    np.testing.assert_allclose(returns.max() - returns.min(), 1000.0, rtol=1e-4)  # 1000 / return range
+
+
+def test_reload_restores_the_trained_state_and_the_same_data(toy):
+    data_file, dirs = toy
+    reloaded = run_lib.reload_run(dirs["csac"])
+    assert reloaded.step == 200
+    ckpt = Checkpointer(os.path.join(dirs["csac"], "checkpoints"))
+    raw = ckpt._manager.restore(200)
+    ckpt.close()
+    # the raw restore is a nested dict: match leaves by their path names, not by order
+    def by_path(tree):
+        return {tuple(re.findall(r"[A-Za-z_0-9]+", jax.tree_util.keystr(path))): leaf
+                for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+    got, want = by_path(reloaded.state), by_path(raw)
+    assert set(got) == set(want) and len(got) > 10
+    for name in got:
+        np.testing.assert_array_equal(np.asarray(got[name]), np.asarray(want[name]), err_msg=str(name))
+    saved = np.load(os.path.join(dirs["csac"], "obs_normalization.npz"))
+    np.testing.assert_array_equal(reloaded.run.obs_stats.mean, saved["mean"])
+
+
+def test_theorem4_runs_on_two_trained_runs_in_return_units(toy):
+    from experiments.reproduce import theorem4_fraction
+    out = theorem4_fraction(toy[1]["csac"], toy[1]["cql-tuned"])
+    assert 0.0 <= out["fraction"] <= 1.0 and out["points"] > 0
+    assert np.isfinite(out["mean_q_cql"]) and np.isfinite(out["mean_lower_bound"])
