@@ -60,7 +60,8 @@ def _summarize(env_name: str, returns, lengths) -> EvalResult:
                       stat(np.mean, scores), stat(np.std, scores))
 
 
-def _resolve_backend(backend: str) -> str:
+def resolve_backend(backend: str) -> str:
+    """"auto" -> "mjx" on a GPU, else "gym"; "mjx" / "gym" unchanged; anything else is a ValueError."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; known backends: {list(BACKENDS)}")
     if backend == "auto":
@@ -229,7 +230,7 @@ def evaluate(policy: Policy, params, env_name: str, num_episodes: int, key: jax.
     """
     _check_args(env_name, num_episodes, max_steps)
     env_options = dict(env_options or {})
-    backend = _resolve_backend(backend)
+    backend = resolve_backend(backend)
     if backend == "mjx":
         rollout = _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version,
                                         deterministic, env_options, seed_axis=None)
@@ -268,7 +269,7 @@ def evaluate_seeds(policy: Policy, params, env_name: str, num_episodes: int, key
         raise ValueError(f"got {raw.shape[0]} keys for {num_seeds} seeds")
     # A shared key is broadcast to one per seed, so both cases are the same compiled program.
     seed_keys = raw if per_seed_keys else jnp.broadcast_to(raw, (num_seeds,) + raw.shape)
-    backend = _resolve_backend(backend)
+    backend = resolve_backend(backend)
     if backend == "mjx":
         rollout = _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version,
                                         deterministic, env_options, seed_axis="seeds")

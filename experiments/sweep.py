@@ -275,7 +275,8 @@ def main(argv=None):
                                            jax.random.PRNGKey(7), alphas)
         write_json(os.path.join(out_dir, "summary.json"), summary)
         if args.policy_coverage_episodes:
-            backend = "mjx" if args.eval_backend == "mjx" or (args.eval_backend == "auto" and jax.default_backend() == "gpu") else "gym"
+            from cac_jax.evaluate import resolve_backend
+            backend = resolve_backend(args.eval_backend)
             summary["policy_coverage"] = lcb_policy_coverage(
                 config, nets, state.agent, jax.vmap(run.agent.policy_params)(state.agent), run.agent.policy,
                 run.obs_stats, env_name, backend, num_episodes=args.policy_coverage_episodes)

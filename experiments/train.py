@@ -156,7 +156,8 @@ def build_parser():
                    help="override an algorithm config field, parsed by its type: alpha=0.2, hidden=64,64, "
                         "value_scaling=false, calib_batch=None")
     p.add_argument("--eval-every", type=int, default=None, help="updates between evaluations (default: 5 per run)")
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, default=None,
+                   help="episodes per evaluation (default: 100 in MJX, where a batch of 100 costs what 10 do; 10 in Gymnasium)")
     p.add_argument("--eval-backend", default="auto", choices=("auto", "mjx", "gym"))
     p.add_argument("--eval-env", default=None, help="environment for evaluation (default: from the dataset name)")
     p.add_argument("--no-eval", action="store_true")
@@ -318,6 +319,9 @@ def on_disk_after_divergence(ckpt) -> str:
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    if args.eval_episodes is None:
+        from cac_jax.evaluate import resolve_backend
+        args.eval_episodes = 100 if resolve_backend(args.eval_backend) == "mjx" else 10
     from experiments.make_dataset import install_maker
     install_maker()  # a missing project dataset is generated from the committed behavior policies
     try:
