@@ -78,12 +78,15 @@ def test_calibrate_residuals_golden():
 
 
 def _mean_coverage(rank_offset, n=99, m=50, alpha=0.1, repeats=4000, seed=0):
-    """Mean test coverage over `repeats` random calibration/test splits of exchangeable scores."""
+    """Mean test coverage over `repeats` random calibration/test splits of exchangeable scores, with
+    the library's threshold (rank_offset 0) or a deliberately wrong rank (the k + offset-th value)."""
     def one(key):
         scores = jax.random.exponential(key, (n + m,))
         calib, test = scores[:n], scores[n:]
-        k = conformal.conformal_rank(n, alpha) + rank_offset
-        q = jnp.sort(calib)[k - 1]
+        if rank_offset == 0:
+            q = conformal.conformal_quantile(calib, alpha)
+        else:
+            q = jnp.sort(calib)[conformal.conformal_rank(n, alpha) + rank_offset - 1]
         return jnp.mean(test <= q)
     cov = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(seed), repeats))
     return np.asarray(cov)

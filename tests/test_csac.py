@@ -116,13 +116,30 @@ def test_policy_deterministic_without_key_and_bounded():
 
 @pytest.mark.parametrize("mode", ["cql", "cql_linear"])
 def test_alpha_q_readings_change_the_critic_loss(mode):
-    nets, state = setup(dataclasses.replace(CFG, alpha_q_mode=mode))
-    cfg = dataclasses.replace(CFG, alpha_q_mode=mode)
-    _, m = csac.critic_update(cfg, nets, state, batch(), jax.random.PRNGKey(1))
-    assert "conformal_penalty" in m and np.isfinite(float(m["conformal_penalty"]))
+    from cac_jax.agents import penalties
+    cfg = dataclasses.replace(CFG, alpha_q_mode=mode, alpha_q=3.0)
+    nets, state = setup(cfg)
+    b, key = batch(), jax.random.PRNGKey(1)
+    # the gap CQL would penalise, per critic and sample, with the key the update uses
+    lse = penalties.cql_logsumexp(key, nets.critic.apply, state.critic.params, nets.actor.apply,
+                                  state.actor.params, b.observations, b.next_observations,
+                                  cfg.cql_num_actions, ACT)
+    gap = np.asarray(penalties.cql_gap(lse, nets.critic.apply(state.critic.params, b.observations, b.actions)))
+    q_alpha = float(np.median(gap))  # so that relu(gap - q_alpha) cuts half of the points
+    state = state._replace(q_alpha=jnp.float32(q_alpha))
+    y = np.asarray(b.rewards) + cfg.gamma * (1 - np.asarray(b.terminals)) * np.asarray(
+        nets.value.apply(state.value_target, b.next_observations))
     if mode == "cql":
-        # relu(gap - q_alpha) with q_alpha = 0 equals mean relu(gap)
-        assert float(m["conformal_penalty"]) >= 0.0
+        expected = np.mean(np.maximum(gap - q_alpha, 0.0))  # only the excess over the interval half-width
+    else:
+        expected = np.mean(gap) - q_alpha / (np.std(y) + cfg.scale_eps)  # gap offset by q_tilde
+    _, m = csac.critic_update(cfg, nets, state, b, key)
+    np.testing.assert_allclose(float(m["conformal_penalty"]), expected, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(float(m["cql_gap"]), np.mean(gap), rtol=1e-5)
+    # and the term reaches the loss: the critic step differs from the plain one's
+    plain, _ = csac.critic_update(CFG, nets, state, b, key)
+    new, _ = csac.critic_update(cfg, nets, state, b, key)
+    assert not tree_equal(plain.critic.params, new.critic.params)
 
 
 def test_invalid_config_fields_are_named():
