@@ -317,9 +317,16 @@ def test_registry_config_validation_and_data_fitted_groups():
 def test_trainer_smoke_vmapped_seeds():
     import sys, os
     sys.path.insert(0, os.path.dirname(__file__))
-    from synthetic import random_dataset, split
+    from synthetic import random_dataset
+    from cac_jax import conformal
+    from cac_jax.agents import csac
     from cac_jax.train import TrainConfig, make_train
-    data = split(random_dataset(num_episodes=30, obs_dim=4, act_dim=2), 10)
+    from cac_jax.types import Dataset, OfflineData
+    full = random_dataset(num_episodes=40, obs_dim=4, act_dim=2)
+    ids = np.asarray(full.episode_ids)
+    part = lambda m: Dataset(*(np.asarray(x)[m] for x in full))
+    # episodes 0-9: never seen (held-out test), 10-19: calibration, 20-39: training
+    test, data = part(ids < 10), OfflineData(part(ids >= 20), part((ids >= 10) & (ids < 20)))
     cfg = csac_group.CSACGroupConfig(hidden=(16, 16), groups="kmeans", num_groups=4)
     agent = csac_group.make(cfg, 4, 2, train_data=data.train)
     train = make_train(agent, TrainConfig(steps=100, batch_size=32, calib_every=25, log_every=50))
@@ -330,4 +337,16 @@ def test_trainer_smoke_vmapped_seeds():
     assert not np.allclose(np.asarray(state.agent.lambdas[0]), np.asarray(state.agent.lambdas[1]))  # seeds differ
     # the k-means groups were fitted once, outside the run: every seed carries the same centroids
     np.testing.assert_array_equal(np.asarray(state.agent.groups.centroids[0]), np.asarray(state.agent.groups.centroids[1]))
-    assert float(np.asarray(metrics["calib_coverage"]).min()) >= 0.85  # Mondrian, in-sample
+    # held-out coverage: the final thresholds g(s, a) (fitted on the calibration episodes by the last
+    # calibration) against the final critic's scores on the 250 test transitions. Mondrian per group
+    # covers >= 0.9 in expectation; 250 test points and ~60 calibration points per group give a
+    # standard deviation of about 0.03, so 0.78 is four of them below.
+    nets = csac.make_networks(cfg, 4, 2)
+    method = csac_group.resolve_method(cfg, 2)
+    for seed in range(2):
+        st = jax.tree.map(lambda x: x[seed], state.agent)
+        q1 = lambda params, obs, act: nets.critic.apply(params, obs, act)[0]
+        scores = conformal.calibration_scores(q1, st.critic.params, nets.value.apply, st.value_target, test, cfg.gamma)
+        g = csac_group.group_widths(st, test.observations, test.actions, method)
+        coverage = float(np.mean(np.asarray(scores) <= np.asarray(g)))
+        assert 0.78 <= coverage <= 0.99, (seed, coverage)  # not trivially everything either
