@@ -38,7 +38,7 @@ def test_calibration_step_is_the_exact_quantile_of_hand_scores():
     # q_hat must not enter the target: a state with another q_hat gives the same threshold
     state = csac_lcb.init_state(cfg, nets, jax.random.PRNGKey(0))._replace(q_hat=jnp.float32(123.0))
     key = jax.random.PRNGKey(3)
-    new_state, metrics = csac_lcb.calibration_step(cfg, nets, state, data.calib, key)
+    new_state, metrics = jax.jit(lambda st, c, k: csac_lcb.calibration_step(cfg, nets, st, c, k))(state, data.calib, key)
 
     # by hand: a' ~ pi(s') with the key the target uses, y = r + gamma (1 - d) (m' - 0.7 sigma'), kappa = 0.7,
     # score = |m - y| / (s + eps), threshold = the ceil((n+1)(1-alpha))-th smallest
@@ -95,57 +95,67 @@ def test_normalised_scores_cover_and_adapt_on_heteroscedastic_data():
     assert cov_norm_noisy > 0.88
 
 
-def _train(steps=200, cfg=None):
-    agent = agents.make_agent("csac-lcb", 11, 3, config=cfg or agents.get_config("csac-lcb", **TINY))
-    return agent, make_trainer(agent, TrainConfig(steps=steps, batch_size=32, calib_every=20, log_every=100))
+TRAIN = TrainConfig(steps=200, batch_size=32, calib_every=20, log_every=100)
 
 
-def test_vmapped_seeds_equal_solo_runs_and_metrics_are_finite():
+@pytest.fixture(scope="module")
+def runs():
+    """One grid program (seeds x bc_weight x diversity_weight, 8 runs) and the plain solo program:
+    every equivalence and effect below reads these, so the module compiles three programs in all."""
     data = tiny_data()
-    _, trainer = _train()
-    keys = jax.random.split(jax.random.PRNGKey(0), 2)
-    vm_state, vm_metrics = jax.jit(jax.vmap(trainer.train, in_axes=(0, None)))(keys, data)
-    solo_state, solo_metrics = jax.jit(trainer.train)(keys[1], data)
+    cfg = agents.get_config("csac-lcb", **TINY)
+    hparams = sharding.grid(bc_weight=[0.0, 5.0], diversity_weight=[0.0, 50.0], seed=[0, 1])
+    seeds = hparams.pop("seed")
+    sharding.check_grid("csac-lcb", cfg, hparams, data.calib.size)
+    grid_train = sharding.make_agent_grid_train("csac-lcb", cfg, TRAIN, 11, 3)
+    keys = jnp.asarray(sharding.seed_keys(seeds))
+    g_state, g_metrics = jax.jit(jax.vmap(grid_train, in_axes=(0, None, 0)))(keys, data, hparams)
+    trainer = make_trainer(agents.make_agent("csac-lcb", 11, 3, config=cfg), TRAIN)
+    solo = jax.jit(trainer.train)
+    plain = [solo(keys[i], data) for i in (0, 1)]  # rows 0 and 1: bc 0, diversity 0, seeds 0 and 1
+    return dict(data=data, cfg=cfg, hparams=hparams, grid=(g_state, g_metrics), plain=plain, trainer=trainer,
+                keys=keys)
+
+
+def test_grid_rows_with_default_values_are_the_plain_solo_runs(runs):
     # float32 sums differ in the last bits between the batched and the solo program and 200 steps
-    # of Adam amplify them; a wrong key or a leak between seeds would differ at O(1)
-    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[1], vm_state)), jax.tree.leaves(solo_state)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-4)
+    # of Adam amplify them; a wrong key, a leak between runs or a hyperparameter not at its default
+    # would differ at O(1)
+    g_state, g_metrics = runs["grid"]
+    for row in (0, 1):
+        solo_state, solo_metrics = runs["plain"][row]
+        for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[row], g_state)), jax.tree.leaves(solo_state)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-3)
     for name in ("critic_loss", "actor_loss", "q_hat", "calib_width", "sigma_policy"):
-        assert np.all(np.isfinite(np.asarray(vm_metrics[name]))), name
+        assert np.all(np.isfinite(np.asarray(g_metrics[name]))), name
     # calibrated: q_hat moved off its initial value and differs between seeds
-    q_hat = np.asarray(vm_metrics["q_hat"])
+    q_hat = np.asarray(g_metrics["q_hat"])
     assert np.all(q_hat != 1.0) and q_hat[0, -1] != q_hat[1, -1]
 
 
-def test_resume_in_chunks_is_bit_identical():
-    data = tiny_data()
-    _, trainer = _train(steps=400)
-    run_blocks = jax.jit(trainer.run_blocks, static_argnums=2)
-    start = trainer.init(jax.random.PRNGKey(5))
-    straight, m_straight = run_blocks(start, data, 4)
-    half, m1 = run_blocks(start, data, 2)
-    resumed, m2 = run_blocks(half, data, 2)
+def test_bc_weight_and_diversity_weight_act(runs):
+    g_state, g_metrics = runs["grid"]
+    hp = runs["hparams"]
+    bc = np.asarray(g_metrics["bc_mse"])[:, -1]
+    div = np.asarray(g_metrics["grad_similarity"])[:, -1]
+    plain = (hp["bc_weight"] == 0) & (hp["diversity_weight"] == 0)
+    strong_bc = (hp["bc_weight"] > 0) & (hp["diversity_weight"] == 0)
+    strong_div = (hp["bc_weight"] == 0) & (hp["diversity_weight"] > 0)
+    # a strong BC term pulls the policy's mean action towards the data's
+    assert bc[strong_bc].mean() < bc[plain].mean()
+    # the diversity term lowers the members' action-gradient similarity
+    assert div[strong_div].mean() < div[plain].mean() - 0.1
+
+
+def test_resume_in_chunks_is_bit_identical(runs):
+    trainer, data = runs["trainer"], runs["data"]
+    one_block = jax.jit(lambda s, d: trainer.run_blocks(s, d, 1))
+    half, _ = one_block(jax.jit(trainer.init)(runs["keys"][0]), data)
+    resumed, m2 = one_block(half, data)
+    straight, m_straight = runs["plain"][0]
     for a, b in zip(jax.tree.leaves(straight), jax.tree.leaves(resumed)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(np.asarray(m_straight["q_hat"][2:]), np.asarray(m2["q_hat"]))
-
-
-def test_grid_default_row_is_the_plain_run_and_bc_weight_acts():
-    data = tiny_data()
-    cfg = agents.get_config("csac-lcb", **TINY)
-    train_cfg = TrainConfig(steps=200, batch_size=32, calib_every=20, log_every=100)
-    hparams = sharding.grid(bc_weight=[0.0, 5.0], alpha=[0.1])
-    sharding.check_grid("csac-lcb", cfg, hparams, data.calib.size)
-    grid_train = sharding.make_agent_grid_train("csac-lcb", cfg, train_cfg, 11, 3)
-    keys = jnp.asarray(sharding.seed_keys([0, 0]))
-    g_state, g_metrics = jax.jit(jax.vmap(grid_train, in_axes=(0, None, 0)))(keys, data, hparams)
-    _, trainer = _train()
-    plain_state, plain_metrics = jax.jit(trainer.train)(keys[0], data)
-    for a, b in zip(jax.tree.leaves(jax.tree.map(lambda x: x[0], g_state)), jax.tree.leaves(plain_state)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-3, atol=1e-3)  # see the vmap test
-    # a strong BC term pulls the policy's mean action towards the data's
-    gap = np.asarray(g_metrics["bc_mse"])[:, -1]
-    assert gap[1] < gap[0]
+    np.testing.assert_array_equal(np.asarray(m_straight["q_hat"][1:]), np.asarray(m2["q_hat"]))
 
 
 def test_config_and_grid_errors_name_the_field():
@@ -169,22 +179,7 @@ def test_pairwise_cosine_by_hand_and_action_gradients_match_jacobian():
     params = nets.critic.init(jax.random.PRNGKey(0))
     obs = jax.random.normal(jax.random.PRNGKey(1), (4, 11))
     act = jnp.tanh(jax.random.normal(jax.random.PRNGKey(2), (4, 3)))
-    got = csac_lcb.action_gradients(nets, params, obs, act)  # [3, 4, 3]
-    for b in range(4):
-        jac = jax.jacobian(lambda a: nets.critic.apply(params, obs[b:b + 1], a[None])[:, 0])(act[b])  # [N, A]
-        np.testing.assert_allclose(np.asarray(got[:, b]), np.asarray(jac), rtol=1e-5, atol=1e-6)
-
-
-def test_diversity_term_lowers_the_members_gradient_similarity():
-    data = tiny_data()
-    sims = []
-    for weight in (0.0, 50.0):
-        cfg = agents.get_config("csac-lcb", **TINY, diversity_weight=weight)
-        agent = agents.make_agent("csac-lcb", 11, 3, config=cfg)
-        nets = csac_lcb.make_networks(cfg, 11, 3)
-        state, _ = jax.jit(make_trainer(agent, TrainConfig(steps=200, batch_size=32, calib_every=20,
-                                                           log_every=100)).train)(jax.random.PRNGKey(0), data)
-        d = data.train
-        sims.append(float(csac_lcb.pairwise_cosine(csac_lcb.action_gradients(
-            nets, state.agent.critic.params, jnp.asarray(d.observations[:256]), jnp.asarray(d.actions[:256])))))
-    assert sims[1] < sims[0] - 0.1
+    got = jax.jit(lambda p, o, a: csac_lcb.action_gradients(nets, p, o, a))(params, obs, act)  # [3, 4, 3]
+    # the per-point Jacobian dQ_i(s_b, a) / da, one point at a time: [B, N, A]
+    jac = jax.jit(jax.vmap(lambda o, a: jax.jacobian(lambda x: nets.critic.apply(params, o[None], x[None])[:, 0])(a)))(obs, act)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(jnp.swapaxes(jac, 0, 1)), rtol=1e-5, atol=1e-6)
