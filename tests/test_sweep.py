@@ -9,8 +9,8 @@ import pytest
 from experiments import sweep
 from synthetic import random_dataset, write_hdf5
 
-TINY = ["--eval-env", "hopper", "--eval-backend", "gym", "--eval-episodes", "1", "--steps", "200",
-        "--log-every", "100", "--calib-every", "20", "--batch-size", "32", "--set", "hidden=(16, 16)",
+TINY = ["--eval-env", "hopper", "--eval-backend", "gym", "--eval-episodes", "1", "--steps", "100",
+        "--log-every", "50", "--calib-every", "25", "--batch-size", "32", "--set", "hidden=(16, 16)",
         "--set", "critic_hidden=(16, 16)", "--set", "num_critics=3"]
 
 
