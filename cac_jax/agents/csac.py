@@ -222,9 +222,8 @@ def update(cfg: CSACConfig, nets: Nets, state: CSACState, batch: Transition, key
     return state, {**critic_m, **actor_m, **value_m, "q_alpha": state.q_alpha}
 
 
-def policy(nets: Nets, params, obs, key=None):
-    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A] (SAC's actor)."""
-    return sac.policy(nets, params, obs, key)
+# policy(nets, params, obs [..., O], key=None) -> action [..., A]: tanh(mean), or a sample with a key
+policy = sac.policy
 
 
 def make(config: Optional[CSACConfig] = None, obs_dim: int = None, act_dim: int = None,

@@ -313,9 +313,8 @@ def update(cfg: CSACLCBConfig, nets: Nets, state: LCBState, batch: Transition, k
     return state._replace(step=state.step + 1), {**critic_m, **actor_m, "q_hat": state.q_hat}
 
 
-def policy(nets: Nets, params, obs, key=None):
-    """tanh(mean) when key is None, else a sample. obs [..., O] -> action [..., A] (SAC's actor)."""
-    return sac.policy(nets, params, obs, key)
+# policy(nets, params, obs [..., O], key=None) -> action [..., A]: tanh(mean), or a sample with a key
+policy = sac.policy
 
 
 def make(config: Optional[CSACLCBConfig] = None, obs_dim: int = None, act_dim: int = None,
