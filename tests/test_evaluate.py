@@ -179,4 +179,4 @@ def test_errors_and_auto_backend():
         ev.evaluate_seeds(linear_policy, {"w": jnp.zeros((OBS_DIM, ACT_DIM)), "b": jnp.zeros(2)},
                           ENV, 1, key, backend="gym")
     expected = "mjx" if jax.default_backend() == "gpu" else "gym"
-    assert ev._resolve_backend("auto") == expected
+    assert ev.resolve_backend("auto") == expected
