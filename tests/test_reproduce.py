@@ -166,4 +166,8 @@ def test_theorems_without_runs_say_not_run(tmp_path):
     os.makedirs(opts.results)
     rows = reproduce.aggregate_theorems(opts)
     assert [r["value"] for r in rows] == ["not run"] * 3
-    assert rows[0]["reference"] == "1093.2"  # hopper-medium's card: behavior return
+    # the reference is the behavior return read from hopper-medium's committed card
+    with open(os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "datasets", "cards",
+                           "hopper-medium.json")) as f:
+        card_return = json.load(f)["return_mean"]
+    assert rows[0]["reference"] == f"{card_return:.1f}"
