@@ -5,6 +5,7 @@
 #   bash experiments/queues/csac_study.sh final-walker2d
 #   bash experiments/queues/csac_study.sh compare-hopper-100k  # one call: csac-lcb grid + CQL-tuned, IQL, csac
 #   bash experiments/queues/csac_study.sh next-hopper-100k     # target pessimism x diversity + baselines
+#   bash experiments/queues/csac_study.sh tune-hopper-100k     # weak BC anchors x target pessimism + IQL 300k
 # Results go to $OUT (or results/sweeps) as each sweep finishes; datasets are made with the card's
 # recipe (Gymnasium, numpy policy) and checked against the card's content hash, so they are the
 # same bytes as on any other machine. LCB_SET (e.g. "--set actor_lr=3e-4") fixes the csac-lcb
@@ -51,6 +52,14 @@ case $stage in
       --axis target_pessimism=3,10 --axis diversity_weight=0,1 --policy-coverage-episodes 16 --tag hopper-medium-csac-lcb-div-100k
     sweep --env hopper-medium --algo cql-tuned --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-cql-tuned-100k
     sweep --env hopper-medium --algo iql --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-iql-100k
+    ;;
+  tune-hopper-100k)
+    # bc_weight 0 overestimates and 0.25 copies the data (results/csac.md): the weak anchors between,
+    # as ReBRAC uses with LayerNorm critics; then IQL at the final length on the same machine and data
+    data hopper-medium
+    sweep --env hopper-medium --algo csac-lcb --seeds 4 --steps 100000 --eval-every 50000 \
+      --axis target_pessimism=1,3 --axis bc_weight=0.01,0.03,0.1 --tag hopper-medium-csac-lcb-bc-100k
+    sweep --env hopper-medium --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-iql-300k
     ;;
   final-hopper|final-walker2d)
     env=${stage#final-}-medium
