@@ -6,6 +6,7 @@
 #   bash experiments/queues/csac_study.sh compare-hopper-100k  # one call: csac-lcb grid + CQL-tuned, IQL, csac
 #   bash experiments/queues/csac_study.sh next-hopper-100k     # target pessimism x diversity + baselines
 #   bash experiments/queues/csac_study.sh tune-hopper-100k     # weak BC anchors x target pessimism + IQL 300k
+#   LCB_SET="--set ..." bash experiments/queues/csac_study.sh final-hopper-lcb  # that cell + CQL-tuned, 300k
 # Results go to $OUT (or results/sweeps) as each sweep finishes; datasets are made with the card's
 # recipe (Gymnasium, numpy policy) and checked against the card's content hash, so they are the
 # same bytes as on any other machine. LCB_SET (e.g. "--set actor_lr=3e-4") fixes the csac-lcb
@@ -60,6 +61,13 @@ case $stage in
     sweep --env hopper-medium --algo csac-lcb --seeds 4 --steps 100000 --eval-every 50000 \
       --axis target_pessimism=1,3 --axis bc_weight=0.01,0.03,0.1 --tag hopper-medium-csac-lcb-bc-100k
     sweep --env hopper-medium --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-iql-300k
+    ;;
+  final-hopper-lcb)
+    # the chosen csac-lcb cell (LCB_SET) at 300k, then CQL-tuned at 300k (IQL 300k: tune-hopper-100k)
+    data hopper-medium
+    sweep --env hopper-medium --algo csac-lcb --seeds 4 --steps 300000 --eval-every 100000 ${LCB_SET:-} \
+      --policy-coverage-episodes 16 --tag hopper-medium-csac-lcb-300k
+    sweep --env hopper-medium --algo cql-tuned --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-cql-tuned-300k
     ;;
   final-hopper|final-walker2d)
     env=${stage#final-}-medium
