@@ -38,23 +38,42 @@ class MLP(nn.Module):
 
 
 def make_q_ensemble(obs_dim: int, act_dim: int, hidden: Sequence[int] = (256, 256),
-                    num: int = 2, layer_norm: bool = False) -> Network:
+                    num: int = 2, layer_norm: bool = False, prior_scale=0.0) -> Network:
     """`num` independent Q(s, a) networks whose parameters are stacked on a leading axis.
 
     apply(params, obs [B, obs_dim], act [B, act_dim]) -> q [num, B]. Stacking (instead of `num`
     separate networks) turns the twin critics into one batched matmul per layer.
+
+    prior_scale != 0 adds a randomised prior: member i is f_i(s, a) + prior_scale * p_i(s, a) with
+    p_i a second network of the same shape, drawn at init and never trained (its output passes
+    through stop_gradient, so an optimiser's update of it is exactly zero). On the data f_i learns
+    to cancel p_i; off the data the fixed, independent p_i keep the members apart, so the
+    ensemble's spread grows with the distance from the data instead of collapsing with it. Params
+    are then {"trained": ..., "prior": ...}, both stacked on the leading [num] axis. prior_scale may
+    be a traced value (a grid over it); only the python number 0 leaves the prior out.
     """
     module = MLP(tuple(hidden), 1, layer_norm)
     dummy = jnp.zeros((1, obs_dim + act_dim))
 
-    def init(key):
+    def init_stack(key):
         return jax.vmap(lambda k: module.init(k, dummy))(jax.random.split(key, num))
 
     def apply_one(params, obs, act):
         return module.apply(params, jnp.concatenate([obs, act], axis=-1))[..., 0]
 
-    def apply(params, obs, act):
+    def apply_stack(params, obs, act):
         return jax.vmap(apply_one, in_axes=(0, None, None))(params, obs, act)
+
+    if isinstance(prior_scale, (int, float)) and prior_scale == 0:
+        return Network(init_stack, apply_stack)
+
+    def init(key):
+        # the trained members get the same draw as without a prior
+        return {"trained": init_stack(key), "prior": init_stack(jax.random.fold_in(key, 1))}
+
+    def apply(params, obs, act):
+        prior = jax.lax.stop_gradient(apply_stack(params["prior"], obs, act))
+        return apply_stack(params["trained"], obs, act) + prior_scale * prior
 
     return Network(init, apply)
 

@@ -310,7 +310,8 @@ LR_FIELDS = {"actor_lr": "actor", "critic_lr": "critic", "value_lr": "value", "e
 # traced-alpha path computes the static rank), so a traced per-run value is safe.
 TRACEABLE_FIELDS = {
     "csac": ("alpha", "alpha_q", "value_scale_min", "scale_eps"),
-    "csac-lcb": ("alpha", "bc_weight", "score_eps", "init_q_hat", "q_hat_max", "target_pessimism", "diversity_weight"),
+    "csac-lcb": ("alpha", "bc_weight", "score_eps", "init_q_hat", "q_hat_max", "target_pessimism", "diversity_weight",
+                 "prior_scale"),
 }
 
 

@@ -183,3 +183,49 @@ def test_pairwise_cosine_by_hand_and_action_gradients_match_jacobian():
     # the per-point Jacobian dQ_i(s_b, a) / da, one point at a time: [B, N, A]
     jac = jax.jit(jax.vmap(lambda o, a: jax.jacobian(lambda x: nets.critic.apply(params, o[None], x[None])[:, 0])(a)))(obs, act)
     np.testing.assert_allclose(np.asarray(got), np.asarray(jnp.swapaxes(jac, 0, 1)), rtol=1e-5, atol=1e-6)
+
+
+def test_randomised_prior_is_fixed_added_and_spreads_off_the_data():
+    # Members f_i + s p_i fitted to y = 0 on x in [-0.2, 0.2]: Adam never moves p_i (zero gradient
+    # through stop_gradient), apply is f + s p exactly, and far from the data the prior keeps the
+    # members apart (the spread there is many times the spread on the data), unlike without it.
+    def fit(prior_scale):
+        net = networks.make_q_ensemble(1, 1, (32, 32), num=5, prior_scale=prior_scale)
+        params = net.init(jax.random.PRNGKey(0))
+        obs = jnp.linspace(-0.2, 0.2, 64)[:, None]
+        opt = csac_lcb.common.adam(3e-3)
+        state = csac_lcb.common.create(opt, params)
+
+        def loss_fn(p):
+            return jnp.mean(net.apply(p, obs, obs) ** 2), {}
+
+        @jax.jit
+        def steps(state):
+            return jax.lax.fori_loop(
+                0, 1500, lambda _, st: csac_lcb.common.gradient_step(opt, st, loss_fn)[0], state)
+
+        state = steps(state)
+        far = jnp.linspace(2.0, 3.0, 64)[:, None]
+        spread = lambda x: float(jnp.mean(jnp.std(net.apply(state.params, x, x), axis=0)))
+        return net, params, state.params, spread(obs), spread(far)
+
+    net, before, after, near, far = fit(5.0)
+    jax.tree.map(np.testing.assert_array_equal, before["prior"], after["prior"])
+    x = jnp.ones((4, 1)) * 0.7
+    plain = networks.make_q_ensemble(1, 1, (32, 32), num=5)
+    np.testing.assert_allclose(net.apply(after, x, x),
+                               plain.apply(after["trained"], x, x) + 5.0 * plain.apply(after["prior"], x, x),
+                               rtol=1e-6, atol=1e-6)
+    _, _, _, near0, far0 = fit(0.0)
+    assert far / near > 10.0
+    assert far / near > 3.0 * (far0 / near0)
+
+
+def test_prior_scale_is_a_grid_axis_and_zero_is_the_plain_network():
+    cfg = csac_lcb.CSACLCBConfig(**TINY)
+    assert "prior_scale" in sharding.sweepable_fields("csac-lcb")
+    with pytest.raises(ValueError, match="prior_scale"):
+        csac_lcb.CSACLCBConfig(prior_scale=-1.0).validate()
+    plain = csac_lcb.make_networks(cfg, 11, 3).critic.init(jax.random.PRNGKey(0))
+    with_prior = csac_lcb.make_networks(dataclasses.replace(cfg, prior_scale=1.0), 11, 3).critic.init(jax.random.PRNGKey(0))
+    jax.tree.map(np.testing.assert_array_equal, plain, with_prior["trained"])

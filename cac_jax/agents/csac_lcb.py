@@ -32,6 +32,11 @@ pairwise cosine similarity of the members' action-gradients grad_a Q_i(s, a) at 
 pushes members to disagree off the data (measured: without it the spread at the policy's actions is
 only ~1.5x the spread at the data's, too little for the lower bound to hold the actor back).
 
+Optional randomised priors (`prior_scale`, off by default): each member adds a fixed random
+network, so the members disagree off the data by construction (Osband et al.'s randomised prior
+functions); the spread, and with it the lower bound's pessimism, then grows with the distance from
+the data while the calibration on held-out data still sets its scale.
+
 Optional behaviour-cloning anchor (`bc_weight`, off by default): + bc_weight * mean ||tanh(mu(s)) -
 a_data||^2 in the actor loss, for comparison with TD3+BC-style regularisation.
 
@@ -71,6 +76,8 @@ class CSACLCBConfig:
     q_hat_max: optional cap on the calibrated coefficient (None = none).
     target_pessimism: kappa of the critic target m' - kappa sigma' (fixed; see the module docstring).
     diversity_weight: weight of the action-gradient similarity penalty in the critic loss (0 = off).
+    prior_scale: scale of each critic's fixed random prior network (0 = none; see
+        `cac_jax.networks.make_q_ensemble`), in the units of Q.
     calib_batch: held-out rows scored per calibration, drawn without replacement (None = all).
     bc_weight: weight of the optional behaviour-cloning term in the actor loss.
     init_entropy / autotune_entropy / target_entropy / entropy_lr: SAC's temperature eta
@@ -95,6 +102,7 @@ class CSACLCBConfig:
     q_hat_max: Optional[float] = None
     target_pessimism: float = 1.0
     diversity_weight: float = 0.0
+    prior_scale: float = 0.0
     calib_batch: Optional[int] = 10_000
     bc_weight: float = 0.0
     init_entropy: float = 1.0
@@ -113,6 +121,8 @@ class CSACLCBConfig:
             raise ValueError(f"csac-lcb config field 'target_pessimism' must be >= 0, got {self.target_pessimism}")
         if self.diversity_weight < 0.0:
             raise ValueError(f"csac-lcb config field 'diversity_weight' must be >= 0, got {self.diversity_weight}")
+        if self.prior_scale < 0.0:
+            raise ValueError(f"csac-lcb config field 'prior_scale' must be >= 0, got {self.prior_scale}")
         if self.bc_weight < 0.0:
             raise ValueError(f"csac-lcb config field 'bc_weight' must be >= 0, got {self.bc_weight}")
         if self.q_hat_max is not None and not self.q_hat_max > 0.0:
@@ -147,7 +157,7 @@ def optimisers(cfg: CSACLCBConfig):
 def make_networks(cfg: CSACLCBConfig, obs_dim: int, act_dim: int) -> Nets:
     return Nets(networks.make_gaussian_actor(obs_dim, act_dim, cfg.hidden, cfg.log_std_min, cfg.log_std_max),
                 networks.make_q_ensemble(obs_dim, act_dim, cfg.critic_hidden, num=cfg.num_critics,
-                                         layer_norm=cfg.critic_layer_norm))
+                                         layer_norm=cfg.critic_layer_norm, prior_scale=cfg.prior_scale))
 
 
 def init_state(cfg: CSACLCBConfig, nets: Nets, key) -> LCBState:
