@@ -5,7 +5,7 @@
 #   bash experiments/queues/csac_study.sh final-walker2d
 #   bash experiments/queues/csac_study.sh compare-hopper-100k  # one call: csac-lcb grid + CQL-tuned, IQL, csac
 #   bash experiments/queues/csac_study.sh next-hopper-100k     # target pessimism x diversity + baselines
-#   bash experiments/queues/csac_study.sh tune-hopper-100k     # weak BC anchors x target pessimism + IQL 300k
+#   bash experiments/queues/csac_study.sh tune-hopper-100k     # weak BC anchors x target pessimism x priors + IQL 300k
 #   LCB_SET="--set ..." bash experiments/queues/csac_study.sh final-hopper-lcb  # that cell + CQL-tuned, 300k
 # Results go to $OUT (or results/sweeps) as each sweep finishes; datasets are made with the card's
 # recipe (Gymnasium, numpy policy) and checked against the card's content hash, so they are the
@@ -56,10 +56,12 @@ case $stage in
     ;;
   tune-hopper-100k)
     # bc_weight 0 overestimates and 0.25 copies the data (results/csac.md): the weak anchors between,
-    # as ReBRAC uses with LayerNorm critics; then IQL at the final length on the same machine and data
+    # as ReBRAC uses with LayerNorm critics, with and without randomised priors (2 seeds: a scan for
+    # the final 4-seed runs); then IQL at the final length on the same machine and data
     data hopper-medium
-    sweep --env hopper-medium --algo csac-lcb --seeds 4 --steps 100000 --eval-every 50000 \
-      --axis target_pessimism=1,3 --axis bc_weight=0.01,0.03,0.1 --tag hopper-medium-csac-lcb-bc-100k
+    sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
+      --axis target_pessimism=1,3 --axis bc_weight=0.01,0.03,0.1 --axis prior_scale=0,10 \
+      --tag hopper-medium-csac-lcb-bc-prior-100k
     sweep --env hopper-medium --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-iql-300k
     ;;
   final-hopper-lcb)
