@@ -114,15 +114,29 @@ def cell_summary(axes, hparams, cell, final_scores):
     return out
 
 
-def lcb_coverage(agent_cfg, nets_of, state, calib, key, alphas, splits: int = 200):
+def run_config(config, traced: dict, i=None):
+    """The config run i of a grid trained with: `traced` ([R] arrays of the grid's traced fields)
+    written in as jnp scalars, so the networks built from it have the grid's structure (e.g. a
+    prior_scale axis puts a prior in every run, 0 included). i=None: `traced` holds one run's values
+    already (inside a vmap)."""
+    values = {k: (v if i is None else jnp.asarray(v[i])) for k, v in traced.items()}
+    return dataclasses.replace(config, **values) if values else config
+
+
+def lcb_coverage(agent_cfg, traced, obs_dim, act_dim, state, calib, key, alphas, splits: int = 200):
     """Theorem 1 on the trained critics: per run, q_hat (at that run's miscoverage, alphas [R]) from a
     random half of the held-out rows, coverage of the other half, over `splits` random halvings.
-    Returns the per-run mean coverage, its spread over splits and each run's target band."""
+    Each run scores with its own config (`traced`: the grid's [R] values). Returns the per-run mean
+    coverage, its spread over splits and each run's target band."""
     from cac_jax import conformal
     from cac_jax.agents import csac_lcb
 
-    cfg = dataclasses.replace(agent_cfg, calib_batch=None)
-    scores = jax.vmap(lambda s: csac_lcb.calibration_scores(cfg, nets_of, s, calib, key)[0])(state)
+    def run_scores(s, hp):
+        cfg = dataclasses.replace(run_config(agent_cfg, hp), calib_batch=None)
+        nets = csac_lcb.make_networks(cfg, obs_dim, act_dim)
+        return csac_lcb.calibration_scores(cfg, nets, s, calib, key)[0]
+
+    scores = jax.vmap(run_scores)(state, traced)
     scores = np.asarray(scores)
     n_total = scores.shape[1]
     n_cal = n_total // 2
@@ -138,7 +152,7 @@ def lcb_coverage(agent_cfg, nets_of, state, calib, key, alphas, splits: int = 20
             "band_per_run": [[1 - a, 1 - a + 1 / (n_cal + 1)] for a in np.asarray(alphas, np.float64).tolist()]}
 
 
-def lcb_policy_coverage(config, nets_of, states, policy_params, agent_policy, obs_stats, env_name, backend,
+def lcb_policy_coverage(config, traced, states, policy_params, agent_policy, obs_stats, env_name, backend,
                         num_episodes: int = 32, horizon: int = 300, seed: int = 0):
     """Coverage where it matters: at the policy's own actions. Per run, roll the final deterministic
     policy out, and at every step whose discounted Monte Carlo return is complete (the episode
@@ -160,8 +174,11 @@ def lcb_policy_coverage(config, nets_of, states, policy_params, agent_policy, ob
 
     rolls = fn(env_name, all_runs_policy, policy_params, obs_stats, runs * num_episodes, 1000, seed)
     out = []
+    obs_dim, act_dim = rolls["obs"].shape[-1], rolls["act"].shape[-1]
     for i in range(runs):
         state_i = jax.tree.map(lambda x: x[i], states)
+        config_i = run_config(config, traced, i)
+        nets_of = csac_lcb.make_networks(config_i, obs_dim, act_dim)
         roll = {k: v[i * num_episodes:(i + 1) * num_episodes] for k, v in rolls.items()}
         alive = roll["alive"]
         g = discounted_returns(roll["rew"], alive, gamma)
@@ -175,7 +192,7 @@ def lcb_policy_coverage(config, nets_of, states, policy_params, agent_policy, ob
         lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
         batch = csac_lcb.Transition(obs, act, roll["rew"][complete].astype(np.float32), norm(roll["next_obs"][complete]),
                                     roll["term"][complete].astype(np.float32))
-        y = np.asarray(csac_lcb.critic_target(config, nets_of, state_i, batch, jax.random.PRNGKey(seed)), np.float64)
+        y = np.asarray(csac_lcb.critic_target(config_i, nets_of, state_i, batch, jax.random.PRNGKey(seed)), np.float64)
         g_c = g[complete]
         out.append({"run": i, "points": int(g_c.size), "mean_episode_length": float(lengths.mean()),
                     "mc_return_mean": float(g_c.mean()) if g_c.size else float("nan"),
@@ -269,16 +286,16 @@ def main(argv=None):
                "cells": cell_summary(axes, hparams, cell, final)}
     if args.algo == "csac-lcb":
         from cac_jax.agents import csac_lcb
-        nets = csac_lcb.make_networks(config, obs_dim, act_dim)
+        traced = {k: v for k, v in hp_tree.items() if k not in sharding.LR_FIELDS}
         alphas = hparams.get("alpha", np.full(num_runs, config.alpha, np.float32))
-        summary["coverage"] = lcb_coverage(config, nets, state.agent, jax.device_put(run.data.calib),
-                                           jax.random.PRNGKey(7), alphas)
+        summary["coverage"] = lcb_coverage(config, traced, obs_dim, act_dim, state.agent,
+                                           jax.device_put(run.data.calib), jax.random.PRNGKey(7), alphas)
         write_json(os.path.join(out_dir, "summary.json"), summary)
         if args.policy_coverage_episodes:
             from cac_jax.evaluate import resolve_backend
             backend = resolve_backend(args.eval_backend)
             summary["policy_coverage"] = lcb_policy_coverage(
-                config, nets, state.agent, jax.vmap(run.agent.policy_params)(state.agent), run.agent.policy,
+                config, traced, state.agent, jax.vmap(run.agent.policy_params)(state.agent), run.agent.policy,
                 run.obs_stats, env_name, backend, num_episodes=args.policy_coverage_episodes)
     write_csv(os.path.join(out_dir, "runs.csv"), [{**run_cols[i], "final_score": float(final[i])} for i in range(num_runs)])
     write_json(os.path.join(out_dir, "summary.json"), summary)
