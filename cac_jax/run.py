@@ -35,24 +35,20 @@ def split_data(dataset: Dataset, calib_ratio: float = 0.1, split_seed: int = 0) 
 
 
 def build_run(algo: str, config, dataset: Dataset, *, calib_ratio: float = 0.1, split_seed: int = 0) -> BuiltRun:
-    """Split `dataset` by episode, normalise states / scale rewards when `config` asks
-    (`normalize_states`, `normalize_rewards`; statistics from the training split only), then build
-    agent `algo` with `config` (fitting what it fits on the training split, e.g. csac-group's groups).
+    """Split `dataset` by episode, normalise states / scale rewards as `config.requirements()` asks
+    (statistics from the training split only), then build agent `algo` with `config`, handing it the
+    training split to fit what it fits there (e.g. csac-group's groups; see `cac_jax.types.Agent`).
     Raises ValueError on an unknown algorithm or an invalid config."""
     config = (config or agents.get_config(algo)).validate()
+    needs = config.requirements()
     data = split_data(dataset, calib_ratio, split_seed)
-    stats = (normalization.fit(data.train) if getattr(config, "normalize_states", False)
-             else normalization.identity(data.train.obs_dim))
+    stats = normalization.fit(data.train) if needs.normalizes_states else normalization.identity(data.train.obs_dim)
     data = normalization.normalise(data, stats)
     scale = 1.0
-    if getattr(config, "normalize_rewards", False):
+    if needs.normalizes_rewards:
         scale = return_range_reward_scale(data.train)
         data = OfflineData(*(d._replace(rewards=(np.asarray(d.rewards) * scale).astype(np.float32)) for d in data))
-    if algo == "csac-group":
-        from cac_jax.agents import csac_group
-        agent = csac_group.make(config, data.train.obs_dim, data.train.act_dim, train_data=data.train)
-    else:
-        agent = agents.make_agent(algo, data.train.obs_dim, data.train.act_dim, config=config)
+    agent = agents.make_agent(algo, data.train.obs_dim, data.train.act_dim, config=config, train_data=data.train)
     return BuiltRun(agent, config, data, stats, scale)
 
 
@@ -85,12 +81,25 @@ class ReloadedRun(NamedTuple):
     step: int
 
 
+def current_field_names(algo: str, fields: dict) -> dict:
+    """`fields` (a config.json's algo_config) with renamed config fields under their current names.
+
+    Run directories written before a field was renamed (`agents.RENAMED_FIELDS`, e.g. csac's `alpha`
+    -> `miscoverage`) record the old name; reading it as the new one lets committed results reload,
+    and resume, as the runs they were. A name is mapped only where `algo`'s config has the new field."""
+    import dataclasses
+    valid = {f.name for f in dataclasses.fields(agents.get_config(algo))}
+    return {agents.RENAMED_FIELDS[k] if agents.RENAMED_FIELDS.get(k) in valid else k: v for k, v in fields.items()}
+
+
 def config_from_json(algo: str, fields: dict):
-    """The preset of `algo` with the fields a config.json recorded (lists back to tuples)."""
+    """The preset of `algo` with the fields a config.json recorded (lists back to tuples; old field
+    names read as their current ones, `current_field_names`)."""
     import dataclasses
     base = agents.get_config(algo)
     valid = {f.name for f in dataclasses.fields(base)}
-    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items() if k in valid}
+    clean = {k: tuple(v) if isinstance(v, list) else v for k, v in current_field_names(algo, fields).items()
+             if k in valid}
     return dataclasses.replace(base, **clean)
 
 

@@ -23,7 +23,7 @@ combination. Two ways for a traced value to reach the computation:
 * learning rates live in the optimiser state (`cac_jax.agents.common.adam` wraps Adam in
   `optax.inject_hyperparams`), so `override_learning_rates` writes them into
   `state.<field>.opt_state.hyperparams["learning_rate"]` right after `init`;
-* numeric config fields an agent only uses in arithmetic (Conformal SAC's miscoverage `alpha`, which
+* numeric config fields an agent only uses in arithmetic (Conformal SAC's `miscoverage`, which
   only reaches `conformal.conformal_quantile` and its traced path; `alpha_q`; csac-lcb's `bc_weight`
   ...; `TRACEABLE_FIELDS`) go into a copy of the config, and the agent is rebuilt from it.
 `make_agent_grid_train(name, ...)` puts both together for any registered agent (seeds x
@@ -309,8 +309,8 @@ LR_FIELDS = {"actor_lr": "actor", "critic_lr": "critic", "value_lr": "value", "e
 # Numeric config fields each agent uses only arithmetically (or hands to `conformal_quantile`, whose
 # traced-alpha path computes the static rank), so a traced per-run value is safe.
 TRACEABLE_FIELDS = {
-    "csac": ("alpha", "alpha_q", "value_scale_min", "scale_eps"),
-    "csac-lcb": ("alpha", "bc_weight", "score_eps", "init_q_hat", "q_hat_max", "target_pessimism", "diversity_weight",
+    "csac": ("miscoverage", "alpha_q", "value_scale_min", "scale_eps"),
+    "csac-lcb": ("miscoverage", "bc_weight", "score_eps", "init_q_hat", "q_hat_max", "target_pessimism", "diversity_weight",
                  "prior_scale"),
 }
 
@@ -360,7 +360,7 @@ def make_agent_grid_train(name: str, config, train_config, obs_dim: int, act_dim
 def check_grid(name: str, config, hparams: Mapping[str, object], calib_size: int):
     """Raise ValueError (naming the field) for values a run cannot use, before compiling: learning
     rates must be positive and finite; every other row must pass the agent's own config checks, and
-    alpha must leave a finite conformal quantile on `calib_size` rows."""
+    miscoverage must leave a finite conformal quantile on `calib_size` rows."""
     import dataclasses
 
     from cac_jax import agents
@@ -373,12 +373,12 @@ def check_grid(name: str, config, hparams: Mapping[str, object], calib_size: int
     for field, values in columns.items():
         if field in LR_FIELDS and not (np.all(np.isfinite(values)) and np.all(values > 0)):
             raise ValueError(f"grid field {field!r} must be positive and finite, got {values.tolist()}")
-        if field == "alpha":
+        if field == "miscoverage":
             if not np.all((values > 0) & (values < 1)):
-                raise ValueError(f"grid field 'alpha' must lie in (0, 1), got {values.tolist()}")
+                raise ValueError(f"grid field 'miscoverage' must lie in (0, 1), got {values.tolist()}")
             needed = conformal.min_calibration_size(float(values.min()))
             if calib_size < needed:
-                raise ValueError(f"calibration split has {calib_size} transitions; grid field 'alpha' down to "
+                raise ValueError(f"calibration split has {calib_size} transitions; grid field 'miscoverage' down to "
                                  f"{values.min()} needs at least {needed}")
     traced = [k for k in columns if k not in LR_FIELDS]
     for row in range(_num_rows(dict(columns)) if columns else 0):

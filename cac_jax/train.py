@@ -20,7 +20,6 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from cac_jax import conformal
 from cac_jax.agents.common import sample_batch
 from cac_jax.types import Agent, OfflineData
 
@@ -80,12 +79,11 @@ def validate_data(agent: Agent, config: TrainConfig, data: OfflineData):
     if (train.obs_dim, train.act_dim) != (agent.obs_dim, agent.act_dim):
         raise ValueError(f"dataset has obs_dim={train.obs_dim}, act_dim={train.act_dim} but the agent was "
                          f"built for obs_dim={agent.obs_dim}, act_dim={agent.act_dim}")
-    alpha = getattr(agent.config, "alpha", None)
-    if alpha is not None:
-        needed = conformal.min_calibration_size(alpha)
-        if calib.size < needed:
-            raise ValueError(f"calibration split has {calib.size} transitions; a finite conformal quantile "
-                             f"at alpha={alpha} needs at least {needed} (raise calib_ratio or alpha)")
+    needs = agent.requirements
+    if calib.size < needs.min_calibration_size:
+        raise ValueError(f"calibration split has {calib.size} transitions; a finite conformal quantile at "
+                         f"miscoverage={needs.miscoverage} needs at least {needs.min_calibration_size} "
+                         f"(raise calib_ratio or the config field 'miscoverage')")
 
 
 class Trainer(NamedTuple):

@@ -5,9 +5,11 @@ All containers are `typing.NamedTuple`s, hence JAX pytrees: they pass through `j
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Optional
 
 import jax
+
+from cac_jax import conformal
 
 Params = Any  # a pytree of arrays
 Metrics = dict  # flat dict of scalar arrays
@@ -67,6 +69,30 @@ class OfflineData(NamedTuple):
     calib: Dataset
 
 
+class Requirements(NamedTuple):
+    """What the driver must do for an agent, read from its config alone (before any data is split or
+    an agent is built, because the normalisation statistics feed the data the agent is built on).
+
+    miscoverage: the conformal miscoverage level the agent calibrates at (coverage 1 - miscoverage);
+        None for an agent with no conformal calibration. Under a traced grid it is a traced scalar.
+    normalizes_states: standardise observations with training-split statistics
+        (`cac_jax.normalization`); the policy then needs `normalization.wrap_policy` on raw inputs.
+    normalizes_rewards: multiply both splits' rewards by the training split's return-range scale
+        (`cac_jax.agents.common.return_range_reward_scale`).
+    """
+
+    miscoverage: Optional[float]
+    normalizes_states: bool
+    normalizes_rewards: bool
+
+    @property
+    def min_calibration_size(self) -> int:
+        """The smallest calibration split with a finite conformal threshold at `miscoverage` (0 when
+        there is none). A property, not a field: computed only when read, so a grid whose
+        miscoverage is traced (its concrete values are checked before compiling) can still build."""
+        return 0 if self.miscoverage is None else conformal.min_calibration_size(self.miscoverage)
+
+
 class Agent(NamedTuple):
     """The contract every algorithm in `cac_jax.agents` satisfies.
 
@@ -76,6 +102,16 @@ class Agent(NamedTuple):
                                                                     algorithms without conformal)
     policy(params, obs [..., obs_dim], key=None) -> action [..., act_dim]   deterministic if no key
     policy_params(state) -> params                                  what `policy` takes
+    requirements: Requirements                                      what the driver does for it
+
+    Building one. Every algorithm module has `make(config, obs_dim, act_dim, *, train_data=None)
+    -> Agent` (through `cac_jax.agents.make_agent`), and every config has `requirements() ->
+    Requirements`, the same value the built agent carries. The driver (`cac_jax.run.build_run`) reads
+    `config.requirements()` to normalise the split data, then calls make with `train_data=` the
+    training split as the agent will see it (after normalisation): the one optional fit step. An
+    agent that fits something on data (csac-group's k-means groups) fits it there; the others
+    ignore it. `cac_jax.train.validate_data` refuses a calibration split smaller than
+    `agent.requirements.min_calibration_size`.
     """
 
     name: str
@@ -87,6 +123,7 @@ class Agent(NamedTuple):
     policy_params: Callable
     obs_dim: int
     act_dim: int
+    requirements: Requirements
 
 
 def no_calibration(state, calib, key):

@@ -147,7 +147,7 @@ def run_double_integrator(args, out_dir: Path):
           f"(train {data.train.size}, calib {data.calib.size})")
     steps = args.steps or 20_000
     train_cfg = TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=min(1000, steps))
-    base = dict(hidden=(64, 64), lr=1e-3, gamma=0.99, alpha=args.alpha)
+    base = dict(hidden=(64, 64), lr=1e-3, gamma=0.99, miscoverage=args.alpha)
     presets = {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}
     trained = train_variants(presets, 2, 1, train_cfg, to_device(data), args.seeds)
 
@@ -242,7 +242,7 @@ def run_cartpole(args, out_dir: Path):
           f"(train {data.train.size}, calib {data.calib.size})")
     steps = args.steps or 20_000
     train_cfg = TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=min(1000, steps))
-    base = dict(hidden=(64, 64), lr=1e-3, gamma=0.99, alpha=args.alpha, normalize_states=True)
+    base = dict(hidden=(64, 64), lr=1e-3, gamma=0.99, miscoverage=args.alpha, normalize_states=True)
     presets = {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}
     trained = train_variants(presets, 4, 1, train_cfg, to_device(data), args.seeds)
 
@@ -306,7 +306,7 @@ def run_mujoco_corners(args, out_dir: Path):
     train_cfg = TrainConfig(steps=steps, batch_size=32 if args.smoke else 256, calib_every=50,
                             log_every=min(1000, steps) if steps % 1000 == 0 else 50)
     decoupled = act_dim > 3
-    base = dict(hidden=(32, 32) if args.smoke else (256, 256), alpha=args.alpha, normalize_states=True,
+    base = dict(hidden=(32, 32) if args.smoke else (256, 256), miscoverage=args.alpha, normalize_states=True,
                 q_form="decoupled" if decoupled else "joint",
                 threshold_groups="dim_sign" if decoupled else "corner")
     presets = {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}

@@ -335,16 +335,6 @@ class RunArtifacts(NamedTuple):
     reward_scale: float = 1.0
 
 
-def make_agent_for(algo: str, config, obs_dim: int, act_dim: int, train=None, allow_unfitted=False):
-    """The registry agent, except csac-group, whose data-fitted groups need the training split (or a
-    template, when the state comes from a checkpoint)."""
-    from cac_jax import agents
-    if algo == "csac-group":
-        from cac_jax.agents import csac_group
-        return csac_group.make(config, obs_dim, act_dim, train_data=train, allow_unfitted=allow_unfitted)
-    return agents.make_agent(algo, obs_dim, act_dim, config=config)
-
-
 def load_run(run_dir: str, seed_index: int = 0, env_name: Optional[str] = None) -> RunArtifacts:
     """A run directory of `experiments.train`: config.json, obs_normalization.npz, checkpoints/.
     Rebuilds the run with `cac_jax.run.reload_run` (same split, normalisation and reward scale as in
@@ -427,7 +417,7 @@ def tiny_run(steps: int = 1000, seed: int = 0, algo: str = "csac-group", hidden=
     stats_ = normalization.fit(data.train)
     data = normalization.normalise(data, stats_)
     cfg = agents.get_config(algo, hidden=tuple(hidden))
-    agent = make_agent_for(algo, cfg, data.train.obs_dim, data.train.act_dim, train=data.train)
+    agent = agents.make_agent(algo, data.train.obs_dim, data.train.act_dim, config=cfg, train_data=data.train)
     train = jax.jit(make_train(agent, TrainConfig(steps=steps, batch_size=64, calib_every=50, log_every=steps)))
     run_state, _ = train(jax.random.PRNGKey(seed), jax.device_put(data))
     return RunArtifacts(agent, run_state.agent, data, stats_, "hopper", None, qpos[in_calib], qvel[in_calib],
@@ -561,7 +551,7 @@ def policy_coverage(run: RunArtifacts, backend: str = "gym", num_episodes: int =
     Widths: the marginal q_alpha and, when the agent has groups, g(s, a), both refitted on the
     calibration split with the final critic. Returns (rows, extras).
     """
-    alpha = alpha if alpha is not None else run.agent.config.alpha
+    alpha = alpha if alpha is not None else run.agent.requirements.miscoverage
     gamma = run.agent.config.gamma
     q1, v = critic_fns(run.agent)
     params = run.agent.policy_params(run.state)

@@ -186,7 +186,8 @@ def non_default(summ):
     preset = agents.get_config(summ["algo"])
     import dataclasses
     base = json.loads(json.dumps(dataclasses.asdict(preset)))
-    return {k: v for k, v in summ["algo_config"].items() if base.get(k) != v}
+    from cac_jax.run import current_field_names  # sweeps written before a field was renamed
+    return {k: v for k, v in current_field_names(summ["algo"], summ["algo_config"]).items() if base.get(k) != v}
 
 
 def last_block_means(rows, axes):

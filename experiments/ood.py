@@ -73,7 +73,7 @@ def ood_study(run: "cv.RunArtifacts", scales=(0.25, 0.5, 1.0, 2.0, 4.0), per_sca
               min_distance=None, k_local: int = 100, alpha=None, seed: int = 0, num_clusters: int = 8):
     """The study on a frozen agent. Returns (samples: dict of [M] arrays for the kept OOD points and
     the in-distribution reference points, summary dict)."""
-    alpha = alpha if alpha is not None else run.agent.config.alpha
+    alpha = alpha if alpha is not None else run.agent.requirements.miscoverage
     rng = np.random.default_rng(seed)
     train, calib = run.data.train, run.data.calib
     s_mean = np.asarray(train.observations, np.float64).mean(0)

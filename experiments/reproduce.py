@@ -103,7 +103,7 @@ def grid_specs(opts) -> list[RunSpec]:
     env, st = opts.ablation_env, opts.ablation_steps
     specs = []
     for alpha, alpha_q, lr in grid_points(opts):
-        flags = ("--set", f"alpha={alpha}", "--set", f"alpha_q={alpha_q}", "--set", f"actor_lr={lr}",
+        flags = ("--set", f"miscoverage={alpha}", "--set", f"alpha_q={alpha_q}", "--set", f"actor_lr={lr}",
                  "--set", f"alpha_q_mode={opts.grid_alpha_q_mode}")
         tag = grid_tag(alpha, alpha_q, lr)
         specs.append(RunSpec("grid", env, "csac", st, run_dir_of(opts, "grid", env, "csac", st, tag), flags, tag))

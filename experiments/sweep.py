@@ -1,11 +1,11 @@
 """A seeds x hyperparameter grid of one algorithm as ONE compiled program, evaluated as it trains.
 
     python -m experiments.sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 \
-        --axis actor_lr=3e-5,3e-4 --axis alpha=0.1,0.02 --out results/sweeps --tag lcb-explore
+        --axis actor_lr=3e-5,3e-4 --axis miscoverage=0.1,0.02 --out results/sweeps --tag lcb-explore
 
 Every run of the grid (product of the --axis values, x --seeds) is one row of a vmapped program
 (`cac_jax.sharding.grid` + `grid_agent`): fields the agent can take traced (learning rates, csac's
-alpha / alpha_q / value_scale_min, csac-lcb's alpha / bc_weight ...) vary inside it. Training runs
+miscoverage / alpha_q / value_scale_min, csac-lcb's miscoverage / bc_weight ...) vary inside it. Training runs
 in chunks of --eval-every updates; after each chunk every run's policy is evaluated (MJX on a GPU,
 all runs x --eval-episodes episodes in one call). Files in <out>/<tag>/, each rewritten as soon as
 a chunk finishes: config.json, metrics.csv (run x log block), eval.csv (run x evaluation),
@@ -287,7 +287,7 @@ def main(argv=None):
     if args.algo == "csac-lcb":
         from cac_jax.agents import csac_lcb
         traced = {k: v for k, v in hp_tree.items() if k not in sharding.LR_FIELDS}
-        alphas = hparams.get("alpha", np.full(num_runs, config.alpha, np.float32))
+        alphas = hparams.get("miscoverage", np.full(num_runs, config.miscoverage, np.float32))
         summary["coverage"] = lcb_coverage(config, traced, obs_dim, act_dim, state.agent,
                                            jax.device_put(run.data.calib), jax.random.PRNGKey(7), alphas)
         write_json(os.path.join(out_dir, "summary.json"), summary)

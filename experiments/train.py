@@ -33,7 +33,7 @@ from tqdm.auto import tqdm
 from cac_jax import agents, normalization
 from cac_jax.checkpoint import Checkpointer, NoReadableCheckpoint
 from cac_jax.io import atomic_open, atomic_write_json
-from cac_jax.run import build_run
+from cac_jax.run import build_run, current_field_names
 from cac_jax.data import load_dataset
 from cac_jax.data.identity import check_same_dataset, dataset_record
 from cac_jax.data.registry import ENV_OF_DATASET
@@ -116,7 +116,7 @@ def parse_field_value(text: str, annotation):
 
 
 def parse_overrides(items, config) -> dict:
-    """['alpha=0.2', 'hidden=(64, 64)'] -> {'alpha': 0.2, 'hidden': (64, 64)}, each value parsed by
+    """['miscoverage=0.2', 'hidden=(64, 64)'] -> {'miscoverage': 0.2, 'hidden': (64, 64)}, each value parsed by
     the type of that field of `config` (a config dataclass). Unknown fields keep their text, for
     `agents.get_config` to refuse with the list of fields. ValueError says what was expected."""
     hints = typing.get_type_hints(type(config))
@@ -153,7 +153,7 @@ def build_parser():
     p.add_argument("--calib-ratio", type=float, default=0.1, help="fraction of transitions held out, by episode")
     p.add_argument("--split-seed", type=int, default=0)
     p.add_argument("--set", action="append", metavar="FIELD=VALUE",
-                   help="override an algorithm config field, parsed by its type: alpha=0.2, hidden=64,64, "
+                   help="override an algorithm config field, parsed by its type: miscoverage=0.2, hidden=64,64, "
                         "value_scaling=false, calib_batch=None")
     p.add_argument("--eval-every", type=int, default=None, help="updates between evaluations (default: 5 per run)")
     p.add_argument("--eval-episodes", type=int, default=None,
@@ -235,6 +235,9 @@ def check_resume_config(run_dir, config):
     with open(os.path.join(run_dir, "config.json")) as f:
         old = json.load(f)
     check_same_dataset(old.get("dataset"), config["dataset"], os.path.join(run_dir, "config.json"))
+    if isinstance(old.get("algo_config"), dict) and old.get("algo") in agents.ALGORITHMS:
+        # a run written before a config field was renamed resumes under the current names
+        old["algo_config"] = current_field_names(old["algo"], old["algo_config"])
     for field in ("env", "algo", "seeds", "seed", "train", "algo_config", "chunk", "calib_ratio", "split_seed"):
         if json.dumps(old.get(field), sort_keys=True) != json.dumps(config.get(field), sort_keys=True):
             raise ValueError(f"--resume: {field!r} differs from the run directory's config.json "

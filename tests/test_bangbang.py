@@ -133,7 +133,7 @@ def test_per_corner_thresholds_equal_hand_computed_quantiles():
     scores = rng.exponential(size=60).astype(np.float32)
     corner = np.r_[np.zeros(19), np.ones(41)].astype(np.int32)
     rng.shuffle(corner)
-    per_corner, group_q, q_marg = bb.fit_thresholds(_parts(1, alpha=0.1), jnp.asarray(scores), jnp.asarray(corner))
+    per_corner, group_q, q_marg = bb.fit_thresholds(_parts(1, miscoverage=0.1), jnp.asarray(scores), jnp.asarray(corner))
     want = [_numpy_conformal(scores[corner == k], 0.1) for k in (0, 1)]
     # n = 19: k = ceil(20 * 0.9) = 18th smallest; n = 41: k = ceil(42 * 0.9) = 38th smallest
     assert want[0] == np.sort(scores[corner == 0])[17] and want[1] == np.sort(scores[corner == 1])[37]
@@ -146,7 +146,7 @@ def test_dim_sign_thresholds_take_the_max_over_groups_and_sparse_groups():
     rng = np.random.default_rng(1)
     scores = rng.exponential(size=80).astype(np.float32)
     corner = rng.integers(0, 3, size=80).astype(np.int32)  # corner 3 = (+, +) never appears
-    parts = _parts(2, alpha=0.2, threshold_groups="dim_sign")
+    parts = _parts(2, miscoverage=0.2, threshold_groups="dim_sign")
     per_corner, group_q, _ = bb.fit_thresholds(parts, jnp.asarray(scores), jnp.asarray(corner))
     bits = bb.corner_bits(2)
     g = {(i, b): _numpy_conformal(scores[bits[corner, i] == b], 0.2) for i in (0, 1) for b in (0, 1)}
@@ -155,9 +155,9 @@ def test_dim_sign_thresholds_take_the_max_over_groups_and_sparse_groups():
     np.testing.assert_allclose(np.asarray(per_corner), want, rtol=1e-6)  # finite: groups are large
 
     # "corner" groups: the unseen corner has no finite interval (inf), unless sparse_groups="marginal"
-    per_corner, _, q_marg = bb.fit_thresholds(_parts(2, alpha=0.2), jnp.asarray(scores), jnp.asarray(corner))
+    per_corner, _, q_marg = bb.fit_thresholds(_parts(2, miscoverage=0.2), jnp.asarray(scores), jnp.asarray(corner))
     assert np.isinf(np.asarray(per_corner)[3]) and np.all(np.isfinite(np.asarray(per_corner)[:3]))
-    per_corner, _, q_marg = bb.fit_thresholds(_parts(2, alpha=0.2, sparse_groups="marginal"),
+    per_corner, _, q_marg = bb.fit_thresholds(_parts(2, miscoverage=0.2, sparse_groups="marginal"),
                                               jnp.asarray(scores), jnp.asarray(corner))
     assert float(per_corner[3]) == pytest.approx(float(q_marg))
 
@@ -215,7 +215,7 @@ def _bandit(key, n):
 
 def test_known_answer_bandit_lower_bound_changes_the_decision():
     data = OfflineData(_bandit(jax.random.PRNGKey(0), 4000), _bandit(jax.random.PRNGKey(1), 2000))
-    cfg = bb.BangBangConfig(hidden=(32, 32), lr=3e-3, alpha=0.1)
+    cfg = bb.BangBangConfig(hidden=(32, 32), lr=3e-3, miscoverage=0.1)
     tools = bb.make_tools(cfg, 2, 1)
     train = jax.jit(make_train(tools.agent, TrainConfig(steps=600, batch_size=128, calib_every=50,
                                                         log_every=600)))
@@ -244,7 +244,7 @@ def test_known_answer_bandit_lower_bound_changes_the_decision():
 
 def test_calibration_step_matches_numpy_per_corner_quantiles():
     data = _bandit(jax.random.PRNGKey(3), 300)
-    tools = bb.make_tools(bb.BangBangConfig(hidden=(16,), alpha=0.2), 2, 1)
+    tools = bb.make_tools(bb.BangBangConfig(hidden=(16,), miscoverage=0.2), 2, 1)
     state = tools.agent.init(jax.random.PRNGKey(0))
     state, metrics = tools.agent.calibrate(state, data, jax.random.PRNGKey(1))
     q = np.asarray(tools.parts.q_net.apply(state.q.params, data.observations))

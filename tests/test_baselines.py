@@ -365,11 +365,11 @@ def test_presets_and_registry():
     i = agents.get_config("iql")
     assert (i.expectile, i.beta, i.max_weight, i.tau, i.gamma) == (0.7, 3.0, 100.0, 0.005, 0.99)
     t = agents.get_config("td3bc")
-    assert (t.bc_alpha, t.policy_noise, t.noise_clip, t.policy_freq, t.normalize_states) == (2.5, 0.2, 0.5, 2, True)
+    assert (t.q_weight, t.policy_noise, t.noise_clip, t.policy_freq, t.normalize_states) == (2.5, 0.2, 0.5, 2, True)
     data = bandit_data()
     for name in ("sac", "cql-untuned", "cql-tuned", "iql", "td3bc"):
         agent = agents.make_agent(name, 3, 2, hidden=TINY)
-        train.validate_data(agent, train.TrainConfig(batch_size=8), data)  # no stray `alpha` field
+        train.validate_data(agent, train.TrainConfig(batch_size=8), data)  # no conformal miscoverage: no calibration-size demand
         state = agent.init(jax.random.PRNGKey(0))
         act = agent.policy(agent.policy_params(state), data.train.observations[:5])
         assert act.shape == (5, 2) and np.all(np.abs(np.asarray(act)) <= 1)
@@ -387,7 +387,7 @@ def test_return_range_reward_scale():
 
 A_STAR = np.asarray([0.5, -0.4], np.float32)
 BANDIT_STATE = np.asarray([0.5, -0.5, 1.0], np.float32)
-OFFSET = -1.0  # keeps |Q| away from 0, where TD3+BC's lambda = alpha / mean|Q| would blow up
+OFFSET = -1.0  # keeps |Q| away from 0, where TD3+BC's lambda = q_weight / mean|Q| would blow up
 BANDIT_TRAIN = train.TrainConfig(steps=3000, batch_size=128, calib_every=50, log_every=500)
 LR = 3e-3
 SMALL = (32, 32)
@@ -457,15 +457,15 @@ def awr_optimum(data: OfflineData, beta: float, expectile: float):
     return (w[:, None] * np.asarray(data.train.actions, np.float64)).sum(0) / w.sum()
 
 
-def td3bc_optimum(data: OfflineData, bc_alpha: float):
+def td3bc_optimum(data: OfflineData, q_weight: float):
     """What TD3+BC's actor converges to when Q = OFFSET - ||a - a*||^2 is exact (one state): the minimiser
-    of lambda ||pi - a*||^2 + mean_j (pi_j - a_j)^2 averaged over the data, lambda = bc_alpha / |Q(pi)|,
+    of lambda ||pi - a*||^2 + mean_j (pi_j - a_j)^2 averaged over the data, lambda = q_weight / |Q(pi)|,
     i.e. pi = (lambda a* + abar / A) / (lambda + 1 / A), solved as a fixed point in lambda."""
     abar = np.asarray(data.train.actions, np.float64).mean(0)
     act_dim = abar.shape[0]
     pi = abar.copy()
     for _ in range(200):
-        lam = bc_alpha / abs(OFFSET - np.sum((pi - A_STAR) ** 2))
+        lam = q_weight / abs(OFFSET - np.sum((pi - A_STAR) ** 2))
         pi = (lam * A_STAR + abar / act_dim) / (lam + 1.0 / act_dim)
     return pi
 
@@ -488,7 +488,7 @@ def test_bandit_policy_finds_best_action(name):
         if name == "iql":
             target = awr_optimum(bandit_data(), agent.config.beta, agent.config.expectile)
         else:
-            target = td3bc_optimum(bandit_data(), agent.config.bc_alpha)
+            target = td3bc_optimum(bandit_data(), agent.config.q_weight)
         assert np.max(np.abs(action - target)) < 0.05, (actions, target)
         assert np.max(np.abs(action - A_STAR)) < 0.15, actions
     else:
@@ -499,7 +499,7 @@ def test_vmapped_seeds_equal_solo_runs():
     """Seed i of jit(vmap(train)) equals jit(train) with key i (TD3+BC: exercises the delayed-actor select).
 
     A short run of its own: batched and unbatched matmuls round differently, and over the bandit's 3000
-    updates the actor's gradient near the optimum (lambda = alpha / mean|Q|) amplifies that to ~1e-3 in
+    updates the actor's gradient near the optimum (lambda = q_weight / mean|Q|) amplifies that to ~1e-3 in
     parameters (measured), too close to any tolerance that would still catch a seed mix-up.
     """
     config = train.TrainConfig(steps=200, batch_size=64, calib_every=50, log_every=100)

@@ -140,12 +140,13 @@ def test_resume_refuses_a_changed_config_before_compiling(dataset_file, finished
 
 
 @pytest.mark.parametrize("extra, message", [
-    (["--set", "alpha=1.5"], "'alpha' must lie in (0, 1)"),
+    (["--set", "miscoverage=1.5"], "'miscoverage' must lie in (0, 1)"),
+    (["--set", "alpha=0.1"], "'alpha' is now 'miscoverage'"),
     (["--batch-size", "100000"], "'batch_size'=100000 exceeds"),
     (["--steps", "-5"], "'steps' must be a positive integer"),
     (["--algo", "nope"], "unknown algorithm 'nope'"),
-    (["--set", "alpha=0.01"], "calibration split has"),
-    (["--set", "alpha=abc"], "CSACConfig.alpha expects a float, got 'abc'"),
+    (["--set", "miscoverage=0.01"], "calibration split has"),
+    (["--set", "miscoverage=abc"], "CSACConfig.miscoverage expects a float, got 'abc'"),
     (["--set", "hidden=64"], "CSACConfig.hidden expects a tuple of ints"),
     (["--set", "hidden=(64, 0.5)"], "CSACConfig.hidden expects a tuple of ints"),
     (["--set", "value_scaling=maybe"], "CSACConfig.value_scaling expects a bool"),

@@ -143,8 +143,8 @@ def test_alpha_q_readings_change_the_critic_loss(mode):
 
 
 def test_invalid_config_fields_are_named():
-    with pytest.raises(ValueError, match="'alpha'"):
-        csac.make(csac.CSACConfig(alpha=1.5), OBS, ACT)
+    with pytest.raises(ValueError, match="'miscoverage'"):
+        csac.make(csac.CSACConfig(miscoverage=1.5), OBS, ACT)
     with pytest.raises(ValueError, match="alpha_q_mode"):
         csac.make(csac.CSACConfig(alpha_q_mode="bogus"), OBS, ACT)
     with pytest.raises(ValueError, match="calib_batch"):

@@ -32,7 +32,7 @@ def test_interval_pieces_by_hand():
 
 
 def test_calibration_step_is_the_exact_quantile_of_hand_scores():
-    cfg = csac_lcb.CSACLCBConfig(**TINY, alpha=0.18, target_pessimism=0.7)
+    cfg = csac_lcb.CSACLCBConfig(**TINY, miscoverage=0.18, target_pessimism=0.7)
     data = tiny_data()
     nets = csac_lcb.make_networks(cfg, 11, 3)
     # q_hat must not enter the target: a state with another q_hat gives the same threshold

@@ -270,9 +270,9 @@ def test_calibrate_matches_independent_fit(agent):
     scores = np.asarray(conformal.calibration_scores(q1, state.critic.params, nets.value.apply,
                                                      state.value_target, calib, cfg.gamma))
     member = np.asarray(grp.membership(state.groups, calib.observations, calib.actions))
-    golden = [_kth(scores[member[:, j]], cfg.alpha) for j in range(4)]
+    golden = [_kth(scores[member[:, j]], cfg.miscoverage) for j in range(4)]
     np.testing.assert_allclose(np.asarray(new.lambdas), golden, rtol=1e-6)
-    assert float(new.q_alpha) == pytest.approx(_kth(scores, cfg.alpha), rel=1e-6)
+    assert float(new.q_alpha) == pytest.approx(_kth(scores, cfg.miscoverage), rel=1e-6)
     assert float(metrics["group_lambda_2"]) == pytest.approx(golden[2], rel=1e-6)
 
 

@@ -154,7 +154,7 @@ def test_grid_aggregation_picks_best_and_heatmap(tmp_path):
     os.makedirs(opts.results)
     rows, best = reproduce.aggregate_grid(opts)
     assert best is not None and "a0.2-aq10-lr3e-05" in best.run_dir and "fresh" in best.run_dir
-    assert best.extra[-2:] == ("--seed", str(reproduce.FRESH_SEED)) and "alpha=0.2" in best.extra
+    assert best.extra[-2:] == ("--seed", str(reproduce.FRESH_SEED)) and "miscoverage=0.2" in best.extra
     assert os.path.getsize(os.path.join(opts.results, "grid.png")) > 1000
     md = open(os.path.join(opts.results, "grid.md")).read()
     assert "10.0 ± 1.4" in md and "not run" in md  # the fresh-seed re-run has not happened

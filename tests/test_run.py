@@ -62,3 +62,26 @@ def test_theorem4_runs_on_two_trained_runs_in_return_units(toy):
     out = theorem4_fraction(toy[1]["csac"], toy[1]["cql-tuned"])
     assert 0.0 <= out["fraction"] <= 1.0 and out["points"] > 0
     assert np.isfinite(out["mean_q_cql"]) and np.isfinite(out["mean_lower_bound"])
+
+
+def test_a_run_directory_with_old_field_names_reloads_and_resumes(toy, tmp_path):
+    """Run directories written before `alpha` became `miscoverage` record the old name."""
+    import json
+    import shutil
+    _, dirs = toy
+    old_dir = shutil.copytree(dirs["csac"], str(tmp_path / "old"))
+    path = os.path.join(old_dir, "config.json")
+    with open(path) as f:
+        current = json.load(f)
+    old = json.loads(json.dumps(current))
+    old["algo_config"]["alpha"] = old["algo_config"].pop("miscoverage")
+    with open(path, "w") as f:
+        json.dump(old, f)
+    a, b = run_lib.reload_run(dirs["csac"]), run_lib.reload_run(old_dir)
+    assert b.run.config == a.run.config and b.step == a.step
+    for x, y in zip(jax.tree.leaves(a.state), jax.tree.leaves(b.state)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    cli.check_resume_config(old_dir, current)  # --resume with today's names accepts the old directory
+    current["algo_config"]["miscoverage"] = 0.2
+    with pytest.raises(ValueError, match="'algo_config' differs"):
+        cli.check_resume_config(old_dir, current)

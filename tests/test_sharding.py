@@ -81,11 +81,11 @@ def test_override_learning_rates_rejects_unknown_state_fields():
 def test_check_csac_grid_names_the_bad_field():
     with pytest.raises(ValueError, match="'actor_lr'"):
         sharding.check_csac_grid({"actor_lr": [1e-4, 0.0]}, calib_size=1000)
-    with pytest.raises(ValueError, match="'alpha' must lie"):
-        sharding.check_csac_grid({"alpha": [0.1, 1.0]}, calib_size=1000)
+    with pytest.raises(ValueError, match="'miscoverage' must lie"):
+        sharding.check_csac_grid({"miscoverage": [0.1, 1.0]}, calib_size=1000)
     # k = ceil((n + 1) * 0.95) <= n first holds at n = 19 (20 * 0.95 = 19).
     with pytest.raises(ValueError, match="needs at least 19"):
-        sharding.check_csac_grid({"alpha": [0.05]}, calib_size=10)
+        sharding.check_csac_grid({"miscoverage": [0.05]}, calib_size=10)
     with pytest.raises(ValueError, match="cannot sweep"):
         sharding.csac_grid_agent(None, 3, 2)({"gamma": jnp.float32(0.9)})
 
@@ -230,8 +230,8 @@ def main():
     out["sharded6_device_sets"] = _sharding_facts(sharded6)[0]
     out["sharded6_vs_vmap8"] = _max_diff(sharded6, _rows(ref8, slice(0, 6)))
 
-    # seeds x actor lr x alpha: rows (seed, lr, alpha) in product order; rows 0 and 4 are the defaults.
-    hparams = sharding.grid(seed=[0, 1], actor_lr=[cfg.actor_lr, 100 * cfg.actor_lr], alpha=[cfg.alpha, 0.3])
+    # seeds x actor lr x miscoverage: rows (seed, lr, miscoverage) in product order; rows 0 and 4 are the defaults.
+    hparams = sharding.grid(seed=[0, 1], actor_lr=[cfg.actor_lr, 100 * cfg.actor_lr], miscoverage=[cfg.miscoverage, 0.3])
     grid_keys = sharding.seed_keys(hparams.pop("seed"))
     sharding.check_csac_grid(hparams, data.calib.size)
     grid_train = sharding.make_csac_grid_train(cfg, train_config, 11, 3)
@@ -242,8 +242,8 @@ def main():
          "device_sets": _sharding_facts((grid_state, grid_metrics))[0]}
     nets = csac.make_networks(cfg, 11, 3)
     static = []
-    for i, alpha in enumerate(hparams["alpha"].tolist()):
-        run_cfg = dataclasses.replace(cfg, alpha=round(alpha, 6))  # a Python float: the static path
+    for i, alpha in enumerate(hparams["miscoverage"].tolist()):
+        run_cfg = dataclasses.replace(cfg, miscoverage=round(alpha, 6))  # a Python float: the static path
         state_i = _rows(agents, i)
         static.append(float(csac.calibration_step(run_cfg, nets, state_i, data.calib, None)[0].q_alpha))
     q_alpha = np.asarray(agents.q_alpha)

@@ -41,7 +41,8 @@ def test_grid_runs_as_one_program_and_writes_every_file(dataset_file, tmp_path):
 
 @pytest.mark.parametrize("bad, message", [(["--axis", "bc_weight=0,-1"], "bc_weight"),
                                           (["--axis", "hidden=1,2"], "cannot sweep"),
-                                          (["--axis", "alpha=abc"], "numbers")])
+                                          (["--axis", "miscoverage=abc"], "numbers"),
+                                          (["--axis", "alpha=0.1,0.2"], "'miscoverage'")])
 def test_bad_grid_is_refused_before_compiling(dataset_file, tmp_path, capsys, bad, message):
     rc = sweep.main(["--env", dataset_file, "--algo", "csac-lcb", "--seeds", "1", "--out", str(tmp_path), *bad, *TINY])
     assert rc == 2

@@ -1,8 +1,9 @@
 """Algorithm registry: `make_agent(name, obs_dim, act_dim, **overrides)`.
 
-Each algorithm module exposes `make(config, obs_dim, act_dim) -> Agent` and `PRESETS`, a dict from
-registry name to its frozen config dataclass. Modules are imported lazily so that importing the
-registry stays cheap and an algorithm's module only loads when used.
+Each algorithm module exposes `make(config, obs_dim, act_dim, *, train_data=None) -> Agent` and
+`PRESETS`, a dict from registry name to its frozen config dataclass; every config has
+`validate()` and `requirements()` (the contract of `cac_jax.types.Agent`). Modules are imported
+lazily so that importing the registry stays cheap and an algorithm's module only loads when used.
 """
 from __future__ import annotations
 
@@ -26,6 +27,15 @@ ALGORITHMS = {
 }
 
 
+# Config fields that were renamed: old name -> new name. Run directories written before the rename
+# record the old names in config.json (`cac_jax.run.config_from_json` maps them), and `--set alpha=`
+# habits get an error that names the new field rather than only "unknown field".
+RENAMED_FIELDS = {
+    "alpha": "miscoverage",  # conformal miscoverage (csac, csac-group, csac-lcb, bang-bang)
+    "bc_alpha": "q_weight",  # TD3+BC's weight of the normalised Q term against behaviour cloning
+}
+
+
 def available() -> list[str]:
     """Every registry name (all their modules ship with the package)."""
     return list(ALGORITHMS)
@@ -40,16 +50,21 @@ def get_config(name: str, **overrides):
     config = module.PRESETS[name]
     fields = {f.name for f in dataclasses.fields(config)}
     unknown = sorted(set(overrides) - fields)
+    renamed = [f"{old!r} is now {RENAMED_FIELDS[old]!r}" for old in unknown if RENAMED_FIELDS.get(old) in fields]
+    if renamed:
+        raise ValueError(f"renamed config field(s) for algorithm {name!r}: {'; '.join(renamed)}")
     if unknown:
         raise ValueError(f"unknown config field(s) {unknown} for algorithm {name!r}; fields: {sorted(fields)}")
     return dataclasses.replace(config, **overrides)
 
 
-def make_agent(name: str, obs_dim: int, act_dim: int, config=None, **overrides):
-    """Build the registered algorithm `name` (config: a full config, else the preset + overrides)."""
+def make_agent(name: str, obs_dim: int, act_dim: int, config=None, train_data=None, **overrides):
+    """Build the registered algorithm `name` (config: a full config, else the preset + overrides).
+    train_data: the training split as the agent will see it (after normalisation), for agents that
+    fit something on data (csac-group's groups); every other agent ignores it."""
     if config is None:
         config = get_config(name, **overrides)
     elif name not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(available())}")
     module = importlib.import_module(f"cac_jax.agents.{ALGORITHMS[name]}")
-    return module.make(config, obs_dim, act_dim)
+    return module.make(config, obs_dim, act_dim, train_data=train_data)

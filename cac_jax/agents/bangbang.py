@@ -28,7 +28,7 @@ decision (argmax_a Q - q = argmax_a Q), so the thresholds depend on the action (
               The corner's interval contains each group's interval, so it keeps coverage >= 1 - alpha
               conditional on every group the point lies in. Needs far fewer rows than 2^d groups.
 * "marginal": one group (q(k) = q_alpha for all k); decisions equal those of argmax Q.
-A group with fewer than `conformal.min_calibration_size(alpha)` rows gets +inf (no finite interval
+A group with fewer than `conformal.min_calibration_size(miscoverage)` rows gets +inf (no finite interval
 exists) when `sparse_groups="inf"`: pi_L never picks such a corner unless every corner is unsupported
 (then it falls back to argmax Q); `sparse_groups="marginal"` substitutes the marginal threshold.
 
@@ -57,7 +57,7 @@ import optax
 from cac_jax import conformal, networks
 from cac_jax.agents import common
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition
+from cac_jax.types import Agent, Requirements, Transition
 
 Q_FORMS = ("joint", "decoupled")
 REDUCES = ("mean", "sum")
@@ -78,7 +78,7 @@ class BangBangConfig:
       network (else with the target network, plain DQN). huber_delta: Huber TD loss (None: squared).
     cql_weight: weight of the discrete CQL term (0: off).
     conformal: use the calibrated thresholds in decisions (False = "dqn-bangbang", q = 0).
-    alpha: conformal miscoverage. threshold_groups / sparse_groups: see the module docstring.
+    miscoverage: conformal miscoverage alpha. threshold_groups / sparse_groups: see the module docstring.
     calib_batch: calibration rows scored per calibration (sampled with replacement; None = all).
     lower_bound_target: pick the bootstrap action a' by the lower bound (only when conformal).
     hysteresis_candidate: "lower" or "q", the candidate a* of `policy_with_memory`.
@@ -99,7 +99,7 @@ class BangBangConfig:
     huber_delta: Optional[float] = None
     cql_weight: float = 0.0
     conformal: bool = True
-    alpha: float = 0.1
+    miscoverage: float = 0.1
     threshold_groups: str = "corner"
     sparse_groups: str = "inf"
     calib_batch: Optional[int] = None
@@ -112,8 +112,8 @@ class BangBangConfig:
         def bad(field, why):
             raise ValueError(f"bangbang config field {field!r} {why}, got {getattr(self, field)!r}")
 
-        if not 0.0 < self.alpha < 1.0:
-            bad("alpha", "must lie in (0, 1)")
+        if not 0.0 < self.miscoverage < 1.0:
+            bad("miscoverage", "must lie in (0, 1)")
         if not 0.0 <= self.gamma <= 1.0:
             bad("gamma", "must lie in [0, 1]")
         if not 0.0 < self.a_max <= 1.0:
@@ -132,10 +132,17 @@ class BangBangConfig:
             bad("policy_epsilon", "must lie in [0, 1]")
         if self.cql_weight < 0:
             bad("cql_weight", "must be >= 0")
-        if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.alpha):
-            bad("calib_batch", f"is too small for a finite conformal quantile at alpha={self.alpha} "
-                               f"(needs >= {conformal.min_calibration_size(self.alpha)})")
+        needed = conformal.min_calibration_size(self.miscoverage)
+        if self.calib_batch is not None and self.calib_batch < needed:
+            bad("calib_batch", f"is too small for a finite conformal quantile at miscoverage={self.miscoverage} "
+                               f"(needs >= {needed})")
         return self
+
+    def requirements(self) -> Requirements:
+        # dqn-bangbang (conformal=False) still calibrates, for its reported thresholds, so both
+        # presets need the calibration split a finite threshold needs.
+        return Requirements(miscoverage=self.miscoverage, normalizes_states=self.normalize_states,
+                            normalizes_rewards=False)
 
 
 class BangBangState(NamedTuple):
@@ -383,8 +390,8 @@ def fit_thresholds(parts: Parts, scores, corner):
     cfg = parts.cfg
     membership = jnp.asarray(parts.membership)
     masks = membership[corner].T  # [G, n]: row j is in group g
-    group_q = jax.vmap(lambda m: conformal.conformal_quantile(scores, cfg.alpha, m))(masks)
-    q_marginal = conformal.conformal_quantile(scores, cfg.alpha)
+    group_q = jax.vmap(lambda m: conformal.conformal_quantile(scores, cfg.miscoverage, m))(masks)
+    q_marginal = conformal.conformal_quantile(scores, cfg.miscoverage)
     return corner_thresholds(group_q, membership, q_marginal, cfg.sparse_groups), group_q, q_marginal
 
 
@@ -442,15 +449,19 @@ def make_tools(config: Optional[BangBangConfig] = None, obs_dim: int = None,
         update=lambda state, batch, key: update(parts, state, batch, key),
         calibrate=lambda state, calib, key: calibration_step(parts, state, calib, key),
         policy=lambda params, obs, key=None: policy(parts, params, obs, key),
-        policy_params=lambda state: PolicyParams(state.q.params, state.thresholds))
+        policy_params=lambda state: PolicyParams(state.q.params, state.thresholds),
+        requirements=cfg.requirements())
     return BangBangTools(agent,
                          lambda params, obs, prev_action: policy_with_memory(parts, params, obs, prev_action),
                          lambda params, obs: parts.q_net.apply(params.q, obs),
                          parts.corners, parts)
 
 
-def make(config: Optional[BangBangConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
-    """The bang-bang corner Q-learner as an `Agent` (see `make_tools` for policy_with_memory)."""
+def make(config: Optional[BangBangConfig] = None, obs_dim: int = None, act_dim: int = None, *,
+         train_data=None) -> Agent:
+    """The bang-bang corner Q-learner as an `Agent` (see `make_tools` for policy_with_memory);
+    train_data is accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     cfg = config or BangBangConfig()
     return make_tools(cfg, obs_dim, act_dim, "csac-bangbang" if cfg.conformal else "dqn-bangbang").agent
 

@@ -58,6 +58,9 @@ def polyak(target_params, online_params, tau: float):
 
 
 # --- entropy coefficient -------------------------------------------------------------------
+# SAC's temperature, eta in this project's metrics and docs (configs: `init_entropy`, `autotune_entropy`,
+# `target_entropy`). The parameter keeps SAC's code name `log_alpha` because checkpoints store it under
+# that key; it is not the conformal miscoverage.
 
 
 def init_log_alpha(init_alpha: float):
@@ -138,4 +141,4 @@ def conformal_actor_critic_agent(name: str, module, cfg, obs_dim: int, act_dim: 
         update=lambda state, batch, key: module.update(cfg, nets, state, batch, key),
         calibrate=lambda state, calib, key: module.calibration_step(cfg, nets, state, calib, key),
         policy=lambda params, obs, key=None: sac.policy(nets, params, obs, key),
-        policy_params=lambda state: state.actor.params)
+        policy_params=lambda state: state.actor.params, requirements=cfg.requirements())

@@ -63,14 +63,15 @@ import jax.numpy as jnp
 
 from cac_jax.agents import common, penalties, sac
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition, no_calibration
+from cac_jax.types import Agent, Requirements, Transition, no_calibration
 
 
 @dataclasses.dataclass(frozen=True)
 class CQLConfig(sac.SACConfig):
     """SAC's fields (see `sac.SACConfig`) plus:
 
-    cql_weight: penalty weight (CORL's `cql_alpha`, the paper's alpha).
+    cql_weight: weight of the conservative penalty (CORL's `cql_alpha`, the CQL paper's alpha; not the
+        entropy temperature, which is SAC's `init_entropy` / metric `eta`).
     cql_num_actions: actions sampled per state from each of the three proposals (3 N in total).
     cql_temperature: temperature of the soft maximum (1.0 = logsumexp).
     cql_lagrange: auto-tune the weight (alpha' * cql_weight) against the threshold `cql_target_action_gap`.
@@ -106,6 +107,10 @@ class CQLConfig(sac.SACConfig):
                              f"[log_alpha_prime_min, log_alpha_prime_max] = [{self.log_alpha_prime_min}, "
                              f"{self.log_alpha_prime_max}]")
         return self
+
+    def requirements(self) -> Requirements:
+        return Requirements(miscoverage=None, normalizes_states=self.normalize_states,
+                            normalizes_rewards=self.normalize_rewards)
 
 
 PRESETS = {
@@ -207,8 +212,11 @@ def make_update(cfg: CQLConfig, nets: sac.Nets):
     return update
 
 
-def make(config: Optional[CQLConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
-    """CQL as an `Agent` (policy and networks are SAC's: a tanh-Gaussian actor, twin Q)."""
+def make(config: Optional[CQLConfig] = None, obs_dim: int = None, act_dim: int = None, *,
+         train_data=None) -> Agent:
+    """CQL as an `Agent` (policy and networks are SAC's: a tanh-Gaussian actor, twin Q); train_data is
+    accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     cfg = (config or PRESETS["cql-untuned"]).validate()
     nets = sac.make_networks(cfg, obs_dim, act_dim)
     return Agent(name="cql", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
@@ -216,4 +224,4 @@ def make(config: Optional[CQLConfig] = None, obs_dim: int = None, act_dim: int =
                  update=make_update(cfg, nets),
                  calibrate=no_calibration,
                  policy=lambda params, obs, key=None: sac.policy(nets, params, obs, key),
-                 policy_params=lambda state: state.actor.params)
+                 policy_params=lambda state: state.actor.params, requirements=cfg.requirements())

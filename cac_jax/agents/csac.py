@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from cac_jax import conformal, networks
 from cac_jax.agents import common, penalties, sac
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition
+from cac_jax.types import Agent, Requirements, Transition
 
 ALPHA_Q_MODES = ("none", "cql", "cql_linear")
 
@@ -40,12 +40,16 @@ class CSACConfig:
 
     gamma: discount. critic_lr / actor_lr / value_lr: Adam step sizes (value_lr is not in Table 4;
     it follows the Q learning rate). tau: Polyak coefficient of the target V. hidden: MLP widths.
-    alpha: conformal miscoverage (1 - alpha coverage; not in Table 4, 0.1 as in the paper's text).
+    miscoverage: the conformal miscoverage, the paper's alpha (coverage 1 - miscoverage; not in Table 4,
+    0.1 as in the paper's text).
     calib_batch: rows of the calibration split scored per calibration (None = all of it).
     value_scaling: apply y_V' = y_V (1 - q_tilde). value_scale_min: lower clip of that factor.
-    scale_eps: the eps of q_tilde. alpha_q / alpha_q_mode: see the module docstring.
+    scale_eps: the eps of q_tilde. alpha_q / alpha_q_mode: Table 4's "conformal penalty scale", the
+    weight of a conservative critic term that Algorithm 1 never uses; alpha_q_mode picks how it is read
+    (module docstring; "none" leaves it unused).
     cql_num_actions: sampled actions per state for the "cql" readings.
-    init_entropy / autotune_entropy / target_entropy: SAC temperature eta; target_entropy None means -act_dim.
+    init_entropy / autotune_entropy / target_entropy: SAC's entropy temperature eta (metric `eta`);
+    target_entropy None means -act_dim. normalize_states: ask the driver to standardise observations.
     """
 
     gamma: float = 0.99
@@ -57,7 +61,7 @@ class CSACConfig:
     hidden: tuple = (256, 256)
     log_std_min: float = -10.0
     log_std_max: float = 2.0
-    alpha: float = 0.1
+    miscoverage: float = 0.1
     calib_batch: Optional[int] = None
     value_scaling: bool = True
     value_scale_min: float = 0.0
@@ -71,15 +75,20 @@ class CSACConfig:
     normalize_states: bool = False
 
     def validate(self):
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"csac config field 'alpha' must lie in (0, 1), got {self.alpha}")
+        if not 0.0 < self.miscoverage < 1.0:
+            raise ValueError(f"csac config field 'miscoverage' must lie in (0, 1), got {self.miscoverage}")
         if self.alpha_q_mode not in ALPHA_Q_MODES:
             raise ValueError(f"csac config field 'alpha_q_mode' must be one of {ALPHA_Q_MODES}, got {self.alpha_q_mode!r}")
         common.check_gamma_tau("csac", self)
-        if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.alpha):
+        needed = conformal.min_calibration_size(self.miscoverage)
+        if self.calib_batch is not None and self.calib_batch < needed:
             raise ValueError(f"csac config field 'calib_batch'={self.calib_batch} is too small for a finite "
-                             f"conformal quantile at alpha={self.alpha} (needs >= {conformal.min_calibration_size(self.alpha)})")
+                             f"conformal quantile at miscoverage={self.miscoverage} (needs >= {needed})")
         return self
+
+    def requirements(self) -> Requirements:
+        return Requirements(miscoverage=self.miscoverage, normalizes_states=self.normalize_states,
+                            normalizes_rewards=False)
 
 
 class CSACState(NamedTuple):
@@ -207,7 +216,7 @@ def calibration_step(cfg: CSACConfig, nets: Nets, state: CSACState, calib, key):
     q1 = lambda params, obs, act: nets.critic.apply(jax.tree.map(lambda x: x[:1], params), obs, act)[0]
     scores = conformal.calibration_scores(q1, state.critic.params, nets.value.apply, state.value_target,
                                           calib, cfg.gamma, key, cfg.calib_batch)
-    q_alpha = conformal.conformal_quantile(scores, cfg.alpha)
+    q_alpha = conformal.conformal_quantile(scores, cfg.miscoverage)
     return state._replace(q_alpha=q_alpha), {"q_alpha": q_alpha, "calib_score_mean": jnp.mean(scores)}
 
 
@@ -227,11 +236,12 @@ policy = sac.policy
 
 
 def make(config: Optional[CSACConfig] = None, obs_dim: int = None, act_dim: int = None,
-         validate: bool = True) -> Agent:
+         validate: bool = True, *, train_data=None) -> Agent:
     """Conformal SAC (Algorithm 1) as an `Agent`: init(key), update(state, batch, key),
     calibrate(state, calib, key), policy(params, obs, key=None). validate=False skips the config
     checks (a grid whose numeric fields are traced; `cac_jax.sharding.check_grid` checks the
-    concrete values first)."""
+    concrete values first). train_data is accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     return common.conformal_actor_critic_agent("csac", sys.modules[__name__], config or CSACConfig(),
                                                obs_dim, act_dim, validate)
 

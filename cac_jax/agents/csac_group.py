@@ -72,8 +72,9 @@ class CSACGroupConfig(CSACConfig):
     kmeans_features: "sa", "s" or "a". k_nearest / group_radius: overlapping k-means groups (1 / 0.0
     = disjoint nearest-centroid groups). bin_feature: the state feature binned by "state_bins".
     group_seed: the k-means key when `make` fits the groups itself.
-    threshold_method: one of THRESHOLD_METHODS. eta: L1 weight of the pinball fit (in-group coverage
-    drops by about eta * n / n_j). pinball_steps / pinball_lr: Adam iterations per calibration and
+    threshold_method: one of THRESHOLD_METHODS. eta: L1 weight of the pinball fit, Algorithm 2's eta
+    (in-group coverage drops by about eta * n / n_j; not the entropy temperature, which the metric
+    `eta` reports as in every SAC-based agent). pinball_steps / pinball_lr: Adam iterations per calibration and
     the initial relative step size. min_group_size: Mondrian groups with fewer calibration points
     take the marginal threshold.
     actor_penalty / lambda_actor / lcb_samples: see the module docstring.
@@ -311,10 +312,10 @@ def calibration_step(cfg: CSACGroupConfig, nets, method: str, state: CSACGroupSt
     init = None
     if method == "pinball":
         # warm start from the last fit; the very first calibration starts from the marginal default
-        marginal = conformal.conformal_quantile(scores, cfg.alpha)
+        marginal = conformal.conformal_quantile(scores, cfg.miscoverage)
         default = jnp.full_like(state.lambdas, marginal) / jnp.maximum(jnp.mean(jnp.sum(member, 1)), 1.0)
         init = jnp.where(jnp.all(state.lambdas == 0.0), default, state.lambdas)
-    fit = grp.fit_thresholds(scores, member, cfg.alpha, method, cfg.eta, min_group_size=cfg.min_group_size,
+    fit = grp.fit_thresholds(scores, member, cfg.miscoverage, method, cfg.eta, min_group_size=cfg.min_group_size,
                              init=init, steps=cfg.pinball_steps, learning_rate=cfg.pinball_lr, return_info=True)
     state = state._replace(q_alpha=fit.marginal, lambdas=fit.lambdas, group_fallback=fit.fallback)
     g = group_widths(state, rows.observations, rows.actions, method)
@@ -364,7 +365,7 @@ def make(config: Optional[CSACGroupConfig] = None, obs_dim: int = None, act_dim:
         update=lambda state, batch, key: update(cfg, nets, method, state, batch, key),
         calibrate=lambda state, calib, key: calibration_step(cfg, nets, method, state, calib, key),
         policy=lambda params, obs, key=None: csac.policy(nets, params, obs, key),
-        policy_params=lambda state: state.actor.params)
+        policy_params=lambda state: state.actor.params, requirements=cfg.requirements())
 
 
 PRESETS = {"csac-group": CSACGroupConfig()}

@@ -11,7 +11,7 @@ ensemble and its *scale* from split-conformal calibration:
 * Normalised nonconformity scores on the held-out calibration split (never trained on):
       score_i = |m(s_i, a_i) - y_i| / (sigma(s_i, a_i) + score_eps)
   with y_i the one-step target below; q_hat = the exact split-conformal quantile at miscoverage
-  `alpha` (`cac_jax.conformal.conformal_quantile`). Then [m - q_hat sigma, m + q_hat sigma] covers
+  `miscoverage` alpha (`cac_jax.conformal.conformal_quantile`). Then [m - q_hat sigma, m + q_hat sigma] covers
   a fresh held-out target with probability in [1 - alpha, 1 - alpha + 1/(n + 1)) (Theorem 1 with a
   locally weighted score; the guarantee needs nothing about the ensemble being right).
 * The lower end L(s, a) = m(s, a) - q_hat sigma(s, a) is what the actor maximises at its own
@@ -60,13 +60,13 @@ import jax.numpy as jnp
 from cac_jax import conformal, networks
 from cac_jax.agents import common, sac
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition
+from cac_jax.types import Agent, Requirements, Transition
 
 
 @dataclasses.dataclass(frozen=True)
 class CSACLCBConfig:
     """Hyperparameters. Shared with Conformal SAC (Table 4): gamma, critic_lr, tau, hidden widths,
-    log-std clamp, batch size (in the trainer), alpha = conformal miscoverage (1 - alpha coverage).
+    log-std clamp, batch size (in the trainer), miscoverage = conformal miscoverage alpha (1 - alpha coverage).
 
     num_critics: ensemble size N (>= 2; the spread needs two members).
     critic_layer_norm: LayerNorm after each hidden layer of the critics (keeps Q bounded off the data).
@@ -96,7 +96,7 @@ class CSACLCBConfig:
     critic_layer_norm: bool = True
     log_std_min: float = -10.0
     log_std_max: float = 2.0
-    alpha: float = 0.1
+    miscoverage: float = 0.1
     score_eps: float = 1e-3
     init_q_hat: float = 1.0
     q_hat_max: Optional[float] = None
@@ -111,8 +111,8 @@ class CSACLCBConfig:
     normalize_states: bool = True
 
     def validate(self):
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"csac-lcb config field 'alpha' must lie in (0, 1), got {self.alpha}")
+        if not 0.0 < self.miscoverage < 1.0:
+            raise ValueError(f"csac-lcb config field 'miscoverage' must lie in (0, 1), got {self.miscoverage}")
         if not isinstance(self.num_critics, int) or self.num_critics < 2:
             raise ValueError(f"csac-lcb config field 'num_critics' must be an integer >= 2, got {self.num_critics!r}")
         if not self.score_eps > 0.0:
@@ -127,12 +127,16 @@ class CSACLCBConfig:
             raise ValueError(f"csac-lcb config field 'bc_weight' must be >= 0, got {self.bc_weight}")
         if self.q_hat_max is not None and not self.q_hat_max > 0.0:
             raise ValueError(f"csac-lcb config field 'q_hat_max' must be positive or None, got {self.q_hat_max}")
-        if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.alpha):
+        if self.calib_batch is not None and self.calib_batch < conformal.min_calibration_size(self.miscoverage):
             raise ValueError(f"csac-lcb config field 'calib_batch'={self.calib_batch} is too small for a finite "
-                             f"conformal quantile at alpha={self.alpha} (needs >= "
-                             f"{conformal.min_calibration_size(self.alpha)})")
+                             f"conformal quantile at miscoverage={self.miscoverage} (needs >= "
+                             f"{conformal.min_calibration_size(self.miscoverage)})")
         common.check_gamma_tau("csac-lcb", self)
         return self
+
+    def requirements(self) -> Requirements:
+        return Requirements(miscoverage=self.miscoverage, normalizes_states=self.normalize_states,
+                            normalizes_rewards=False)
 
 
 class LCBState(NamedTuple):
@@ -302,10 +306,10 @@ def calibration_scores(cfg: CSACLCBConfig, nets: Nets, state: LCBState, calib, k
 
 
 def calibration_step(cfg: CSACLCBConfig, nets: Nets, state: LCBState, calib, key):
-    """q_hat <- the conformal quantile (miscoverage cfg.alpha) of the normalised held-out scores,
+    """q_hat <- the conformal quantile (miscoverage cfg.miscoverage) of the normalised held-out scores,
     capped at q_hat_max when set."""
     scores, abs_err, sigma = calibration_scores(cfg, nets, state, calib, key)
-    q_hat = conformal.conformal_quantile(scores, cfg.alpha)
+    q_hat = conformal.conformal_quantile(scores, cfg.miscoverage)
     if cfg.q_hat_max is not None:
         q_hat = jnp.minimum(q_hat, cfg.q_hat_max)
     return state._replace(q_hat=q_hat), {"q_hat": q_hat, "calib_abs_err": jnp.mean(abs_err),
@@ -328,11 +332,12 @@ policy = sac.policy
 
 
 def make(config: Optional[CSACLCBConfig] = None, obs_dim: int = None, act_dim: int = None,
-         validate: bool = True) -> Agent:
+         validate: bool = True, *, train_data=None) -> Agent:
     """Conformal SAC with the (s, a)-dependent lower bound as an `Agent`: init(key), update(state, batch, key),
     calibrate(state, calib, key), policy(params, obs, key=None). validate=False skips the config
     checks (a grid whose numeric fields are traced; `cac_jax.sharding.check_grid` checks the
-    concrete values first)."""
+    concrete values first). train_data is accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     return common.conformal_actor_critic_agent("csac-lcb", sys.modules[__name__], config or CSACLCBConfig(),
                                                obs_dim, act_dim, validate)
 

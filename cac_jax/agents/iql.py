@@ -37,7 +37,7 @@ import optax
 from cac_jax import networks
 from cac_jax.agents import common
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition, no_calibration
+from cac_jax.types import Agent, Requirements, Transition, no_calibration
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +63,10 @@ class IQLConfig:
     actor_lr_decay_steps: Optional[int] = 1_000_000
     normalize_states: bool = True
     normalize_rewards: bool = True
+
+    def requirements(self) -> Requirements:
+        return Requirements(miscoverage=None, normalizes_states=self.normalize_states,
+                            normalizes_rewards=self.normalize_rewards)
 
     def validate(self):
         common.check_gamma_tau("iql", self)
@@ -225,7 +229,10 @@ def policy(nets: Nets, params, obs, key=None):
     return jnp.clip(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape, mean.dtype), -1.0, 1.0)
 
 
-def make(config: Optional[IQLConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
+def make(config: Optional[IQLConfig] = None, obs_dim: int = None, act_dim: int = None, *,
+         train_data=None) -> Agent:
+    """IQL as an `Agent`; train_data is accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     cfg = (config or IQLConfig()).validate()
     nets = make_networks(cfg, obs_dim, act_dim)
     return Agent(name="iql", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
@@ -233,4 +240,4 @@ def make(config: Optional[IQLConfig] = None, obs_dim: int = None, act_dim: int =
                  update=lambda state, batch, key: update(cfg, nets, state, batch, key),
                  calibrate=no_calibration,
                  policy=lambda params, obs, key=None: policy(nets, params, obs, key),
-                 policy_params=lambda state: state.actor.params)
+                 policy_params=lambda state: state.actor.params, requirements=cfg.requirements())

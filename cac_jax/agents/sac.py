@@ -16,14 +16,17 @@ import jax.numpy as jnp
 from cac_jax import networks
 from cac_jax.agents import common
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition, no_calibration
+from cac_jax.types import Agent, Requirements, Transition, no_calibration
 
 
 @dataclasses.dataclass(frozen=True)
 class SACConfig:
     """gamma, learning rates, tau, widths; defaults follow the paper's Table 4 (actor lr 3e-5) so
     the offline SAC column is the same recipe as Conformal SAC minus the conformal parts.
-    backup_entropy: subtract eta log pi(a'|s') in the critic target (standard SAC)."""
+    init_entropy / autotune_entropy / target_entropy: the entropy temperature eta (SAC's "alpha",
+    `exp(log_alpha)` in the state; metric `eta`): its initial value, whether it is tuned, and the
+    target entropy it is tuned towards (None: -act_dim). backup_entropy: subtract eta log pi(a'|s')
+    in the critic target (standard SAC). normalize_states: ask the driver to standardise observations."""
 
     gamma: float = 0.99
     critic_lr: float = 3e-4
@@ -43,6 +46,9 @@ class SACConfig:
     def validate(self):
         common.check_gamma_tau("sac", self)
         return self
+
+    def requirements(self) -> Requirements:
+        return Requirements(miscoverage=None, normalizes_states=self.normalize_states, normalizes_rewards=False)
 
 
 PRESETS = {
@@ -160,7 +166,10 @@ def policy(nets: Nets, params, obs, key=None):
     return networks.sample_tanh_gaussian(key, mean, log_std)[0]
 
 
-def make(config: Optional[SACConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
+def make(config: Optional[SACConfig] = None, obs_dim: int = None, act_dim: int = None, *,
+         train_data=None) -> Agent:
+    """Offline SAC as an `Agent`; train_data is accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     cfg = (config or SACConfig()).validate()
     nets = make_networks(cfg, obs_dim, act_dim)
     return Agent(name="sac", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
@@ -168,4 +177,4 @@ def make(config: Optional[SACConfig] = None, obs_dim: int = None, act_dim: int =
                  update=make_update(cfg, nets),
                  calibrate=no_calibration,
                  policy=lambda params, obs, key=None: policy(nets, params, obs, key),
-                 policy_params=lambda state: state.actor.params)
+                 policy_params=lambda state: state.actor.params, requirements=cfg.requirements())

@@ -3,12 +3,13 @@
 * critic: both Q_i regress on y = r + gamma (1 - d) min_i Q'_i(s', a'), a' = clip(pi'(s') + eps, -1, 1),
   eps = clip(N(0, policy_noise^2), -noise_clip, noise_clip) (target policy smoothing);
 * actor (every `policy_freq`-th update): minimise -lambda mean_b Q_1(s, pi(s)) + mean_{b,j} (pi(s) - a)^2,
-  lambda = bc_alpha / mean_b |Q_1(s, pi(s))| held constant (no gradient through the normaliser);
+  lambda = q_weight / mean_b |Q_1(s, pi(s))| held constant (no gradient through the normaliser);
 * targets pi', Q' move by Polyak (tau) on the actor's steps only.
-Defaults follow the paper and CORL's `td3_bc.py`: bc_alpha 2.5, policy noise 0.2, noise clip 0.5,
+Defaults follow the paper and CORL's `td3_bc.py`: q_weight (the paper's alpha) 2.5, policy noise 0.2, noise clip 0.5,
 policy delay 2, tau 0.005, gamma 0.99, lr 3e-4 for both, 2x256 MLPs, deterministic tanh actor, and
-state normalisation (`normalize_states=True`, done by the driver; no reward normalisation). The field is
-`bc_alpha`, not `alpha`, because `alpha` means conformal miscoverage in this project's configs.
+state normalisation (`normalize_states=True`, done by the driver; no reward normalisation). The
+paper's alpha is the field `q_weight`: it weighs the normalised Q term against behaviour cloning
+(larger: less BC), and every alpha in this project has a name saying what it is.
 
 Policy delay without branching: a `lax.cond` on the step counter would become a select under vmap
 anyway, so `actor_update` always computes the actor's Adam step and then keeps it or discards it with
@@ -29,13 +30,14 @@ import jax.numpy as jnp
 from cac_jax import networks
 from cac_jax.agents import common
 from cac_jax.agents.common import TrainState
-from cac_jax.types import Agent, Transition, no_calibration
+from cac_jax.types import Agent, Requirements, Transition, no_calibration
 
 
 @dataclasses.dataclass(frozen=True)
 class TD3BCConfig:
     """gamma: discount. actor_lr / critic_lr: Adam step sizes. tau: Polyak rate of both targets.
-    hidden: MLP widths. bc_alpha: the paper's alpha (Q-term weight before normalisation).
+    hidden: MLP widths. q_weight: the paper's alpha, the numerator of lambda = q_weight / mean|Q|, i.e.
+    the weight of the normalised Q term against the BC term (0: pure behaviour cloning).
     policy_noise / noise_clip: target policy smoothing (actions live in [-1, 1], so no max_action
     scaling). policy_freq: critic updates per actor/target update. expl_noise: std of the noise that
     `policy` adds when given a key. normalize_states / normalize_rewards: driver-side preprocessing."""
@@ -45,7 +47,7 @@ class TD3BCConfig:
     critic_lr: float = 3e-4
     tau: float = 0.005
     hidden: tuple = (256, 256)
-    bc_alpha: float = 2.5
+    q_weight: float = 2.5
     policy_noise: float = 0.2
     noise_clip: float = 0.5
     policy_freq: int = 2
@@ -57,12 +59,16 @@ class TD3BCConfig:
         common.check_gamma_tau("td3bc", self)
         if not (isinstance(self.policy_freq, int) and self.policy_freq >= 1):
             raise ValueError(f"td3bc config field 'policy_freq' must be an integer >= 1, got {self.policy_freq!r}")
-        if self.bc_alpha < 0.0:
-            raise ValueError(f"td3bc config field 'bc_alpha' must be >= 0, got {self.bc_alpha}")
+        if self.q_weight < 0.0:
+            raise ValueError(f"td3bc config field 'q_weight' must be >= 0, got {self.q_weight}")
         if self.policy_noise < 0.0 or self.noise_clip < 0.0:
             raise ValueError(f"td3bc config fields 'policy_noise' and 'noise_clip' must be >= 0, got "
                              f"{self.policy_noise}, {self.noise_clip}")
         return self
+
+    def requirements(self) -> Requirements:
+        return Requirements(miscoverage=None, normalizes_states=self.normalize_states,
+                            normalizes_rewards=self.normalize_rewards)
 
 
 PRESETS = {"td3bc": TD3BCConfig()}
@@ -111,13 +117,13 @@ def is_actor_step(cfg: TD3BCConfig, step):
 # --- losses: pure array functions -------------------------------------------------------------
 
 
-def actor_loss_terms(q, pi, data_actions, bc_alpha: float):
+def actor_loss_terms(q, pi, data_actions, q_weight: float):
     """TD3+BC's actor loss from its pieces: q [B] = Q_1(s, pi(s)), pi and data_actions [B, A].
 
-    Returns (loss, lambda) with lambda = bc_alpha / mean|q| held constant, loss = -lambda mean(q) +
+    Returns (loss, lambda) with lambda = q_weight / mean|q| held constant, loss = -lambda mean(q) +
     mean((pi - a)^2) (the MSE averages over batch and action dimensions, as F.mse_loss).
     """
-    lmbda = jax.lax.stop_gradient(bc_alpha / jnp.mean(jnp.abs(q)))
+    lmbda = jax.lax.stop_gradient(q_weight / jnp.mean(jnp.abs(q)))
     return -lmbda * jnp.mean(q) + jnp.mean((pi - data_actions) ** 2), lmbda
 
 
@@ -153,7 +159,7 @@ def actor_update(cfg: TD3BCConfig, nets: Nets, state: TD3BCState, batch: Transit
     def loss_fn(params):
         pi = nets.actor.apply(params, batch.observations)
         q = nets.critic.apply(state.critic.params, batch.observations, pi)[0]
-        loss, lmbda = actor_loss_terms(q, pi, batch.actions, cfg.bc_alpha)
+        loss, lmbda = actor_loss_terms(q, pi, batch.actions, cfg.q_weight)
         return loss, (lmbda, jnp.mean((pi - batch.actions) ** 2))
 
     stepped, loss, (lmbda, bc_mse) = common.gradient_step(optimisers(cfg)["actor"], state.actor, loss_fn)
@@ -181,7 +187,10 @@ def policy(cfg: TD3BCConfig, nets: Nets, params, obs, key=None):
     return jnp.clip(action + cfg.expl_noise * jax.random.normal(key, action.shape, action.dtype), -1.0, 1.0)
 
 
-def make(config: Optional[TD3BCConfig] = None, obs_dim: int = None, act_dim: int = None) -> Agent:
+def make(config: Optional[TD3BCConfig] = None, obs_dim: int = None, act_dim: int = None, *,
+         train_data=None) -> Agent:
+    """TD3+BC as an `Agent`; train_data is accepted for the uniform `make` signature and unused."""
+    del train_data  # nothing is fitted on data
     cfg = (config or TD3BCConfig()).validate()
     nets = make_networks(cfg, obs_dim, act_dim)
     return Agent(name="td3bc", config=cfg, obs_dim=obs_dim, act_dim=act_dim,
@@ -189,4 +198,4 @@ def make(config: Optional[TD3BCConfig] = None, obs_dim: int = None, act_dim: int
                  update=lambda state, batch, key: update(cfg, nets, state, batch, key),
                  calibrate=no_calibration,
                  policy=lambda params, obs, key=None: policy(cfg, nets, params, obs, key),
-                 policy_params=lambda state: state.actor.params)
+                 policy_params=lambda state: state.actor.params, requirements=cfg.requirements())

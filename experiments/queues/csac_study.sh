@@ -26,9 +26,9 @@ case $stage in
   explore-hopper)
     data hopper-medium
     sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
-      --axis alpha=0.1,0.02 --axis target_pessimism=1,3 --axis bc_weight=0,0.25 --tag hopper-lcb-explore
+      --axis miscoverage=0.1,0.02 --axis target_pessimism=1,3 --axis bc_weight=0,0.25 --tag hopper-lcb-explore
     sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 \
-      --axis alpha=0.05,0.1,0.2 --axis actor_lr=3e-5,3e-4 --tag hopper-csac-none
+      --axis miscoverage=0.05,0.1,0.2 --axis actor_lr=3e-5,3e-4 --tag hopper-csac-none
     sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 \
       --axis value_scale_min=0.5,1.0 --tag hopper-csac-vsm
     sweep --env hopper-medium --algo csac --seeds 4 --steps 100000 --eval-every 50000 --calib-every 10 \

@@ -1,0 +1,139 @@
+"""The agent contract: what the driver does for an agent is read from `Agent.requirements` (and, before
+the agent exists, `config.requirements()`), never guessed from config field names; every agent takes
+the training split through one `make(..., train_data=)` path; the renamed alphas validate, refuse
+their old names with the new one, and old run configs still load."""
+import dataclasses
+import inspect
+import json
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from cac_jax import agents, run as run_lib, train
+from cac_jax.agents import csac_group
+from cac_jax.types import Requirements
+from synthetic import random_dataset, split
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# registry name -> (miscoverage, normalizes_states, normalizes_rewards, min_calibration_size) of the preset,
+# written out by hand from the papers' recipes: a changed preset or a forgotten field fails here.
+EXPECTED = {
+    "csac": (0.1, False, False, 9),
+    "csac-group": (0.1, False, False, 9),
+    "csac-lcb": (0.1, True, False, 9),
+    "sac": (None, False, False, 0),
+    "cql-untuned": (None, False, False, 0),
+    "cql-tuned": (None, True, False, 0),
+    "iql": (None, True, True, 0),
+    "td3bc": (None, True, False, 0),
+    "csac-bangbang": (0.1, False, False, 9),
+    "dqn-bangbang": (0.1, False, False, 9),  # still calibrates, for its reported thresholds
+}
+
+
+def small(name, **overrides):
+    cfg = agents.get_config(name, **overrides)
+    names = {f.name for f in dataclasses.fields(cfg)}
+    return dataclasses.replace(cfg, **{k: (8,) for k in ("hidden", "critic_hidden") if k in names})
+
+
+def test_every_registered_agent_states_its_requirements():
+    assert set(EXPECTED) == set(agents.available())
+    data = random_dataset(num_episodes=4, episode_len=10, obs_dim=5, act_dim=2)
+    for name, (miscoverage, states, rewards, min_calib) in EXPECTED.items():
+        cfg = small(name)
+        needs = cfg.requirements()
+        assert isinstance(needs, Requirements), name
+        assert (needs.miscoverage, needs.normalizes_states, needs.normalizes_rewards) == (miscoverage, states, rewards), name
+        assert needs.min_calibration_size == min_calib, name
+        # every module's make takes the training split through the same keyword
+        agent = agents.make_agent(name, 5, 2, config=cfg, train_data=data)
+        assert agent.requirements == needs, name
+
+
+def test_requirements_follow_the_config():
+    assert agents.get_config("csac", miscoverage=0.05).requirements().min_calibration_size == 19
+    assert agents.get_config("csac-lcb", miscoverage=0.18).requirements().min_calibration_size == 5
+    assert agents.get_config("csac-bangbang", miscoverage=0.2).requirements().miscoverage == 0.2
+    assert agents.get_config("sac", normalize_states=True).requirements().normalizes_states
+    assert agents.get_config("cql-tuned", normalize_rewards=True).requirements().normalizes_rewards
+    assert not agents.get_config("iql", normalize_rewards=False).requirements().normalizes_rewards
+    assert Requirements(None, False, False).min_calibration_size == 0
+
+
+def test_build_run_reads_the_contract_not_field_names(monkeypatch):
+    ds = random_dataset(num_episodes=20, obs_dim=6, act_dim=2)
+    cfg = small("sac")
+    assert not cfg.normalize_states
+    plain = run_lib.build_run("sac", cfg, ds)
+    assert np.all(np.asarray(plain.obs_stats.std) == 1.0) and plain.reward_scale == 1.0
+    # a config whose contract asks for both, whatever its fields say: build_run follows the contract
+    monkeypatch.setattr(type(cfg), "requirements", lambda self: Requirements(None, True, True))
+    asked = run_lib.build_run("sac", cfg, ds)
+    np.testing.assert_allclose(np.asarray(asked.data.train.observations, np.float64).mean(0), 0.0, atol=1e-4)
+    assert asked.reward_scale != 1.0
+    assert asked.agent.requirements == Requirements(None, True, True)
+    # no per-algorithm branch in the one place a run is assembled
+    source = inspect.getsource(run_lib.build_run)
+    assert not any(f'"{name}"' in source for name in agents.available())
+
+
+def test_build_run_fits_csac_group_groups_through_the_generic_path():
+    ds = random_dataset(num_episodes=20, obs_dim=6, act_dim=4)
+    cfg = small("csac-group", groups="kmeans", num_groups=3, kmeans_iters=5)
+    built = run_lib.build_run("csac-group", cfg, ds, calib_ratio=0.2)
+    got = built.agent.init(jax.random.PRNGKey(0)).groups
+    want = csac_group.fit_groups(cfg, built.data.train)  # on the split the agent sees
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # and without the training split the data-fitted kind refuses to build
+    with pytest.raises(ValueError, match="fitted on data"):
+        agents.make_agent("csac-group", 6, 4, config=cfg)
+
+
+def test_the_calibration_size_check_uses_the_contract():
+    data = split(random_dataset(num_episodes=12, episode_len=10, obs_dim=5, act_dim=2), calib_episodes=1)
+    assert data.calib.size == 10
+    config = train.TrainConfig(batch_size=8)
+    agent = agents.make_agent("csac", 5, 2, config=small("csac", miscoverage=0.05))  # needs 19 rows
+    with pytest.raises(ValueError, match=r"calibration split has 10 .*miscoverage=0.05 needs at least 19"):
+        train.validate_data(agent, config, data)
+    train.validate_data(agent._replace(requirements=Requirements(None, False, False)), config, data)
+    train.validate_data(agents.make_agent("csac", 5, 2, config=small("csac", miscoverage=0.1)), config, data)
+    train.validate_data(agents.make_agent("td3bc", 5, 2, config=small("td3bc")), config, data)
+
+
+@pytest.mark.parametrize("name, field, bad", [("csac", "miscoverage", 1.5), ("csac-group", "miscoverage", 0.0),
+                                              ("csac-lcb", "miscoverage", 1.0), ("csac-bangbang", "miscoverage", -0.1),
+                                              ("td3bc", "q_weight", -1.0)])
+def test_renamed_fields_validate_under_their_new_names(name, field, bad):
+    with pytest.raises(ValueError, match=f"'{field}'"):
+        agents.get_config(name, **{field: bad}).validate()
+
+
+@pytest.mark.parametrize("name, old, new", [("csac", "alpha", "miscoverage"), ("csac-lcb", "alpha", "miscoverage"),
+                                            ("csac-group", "alpha", "miscoverage"),
+                                            ("dqn-bangbang", "alpha", "miscoverage"), ("td3bc", "bc_alpha", "q_weight")])
+def test_old_names_are_refused_with_the_new_one(name, old, new):
+    with pytest.raises(ValueError, match=f"'{old}' is now '{new}'"):
+        agents.get_config(name, **{old: 0.2})
+    with pytest.raises(ValueError, match="unknown config field"):  # sac never had a conformal alpha
+        agents.get_config("sac", alpha=0.2)
+
+
+def test_old_style_config_json_loads():
+    cfg = run_lib.config_from_json("csac", {"alpha": 0.2, "hidden": [16, 16], "alpha_q": 3.0})
+    assert (cfg.miscoverage, cfg.hidden, cfg.alpha_q) == (0.2, (16, 16), 3.0)
+    assert run_lib.config_from_json("td3bc", {"bc_alpha": 4.0}).q_weight == 4.0
+    assert run_lib.config_from_json("csac", {"miscoverage": 0.3}).miscoverage == 0.3
+    # run directories committed before the rename
+    for rel, field, old in (("results/baselines/hopper-medium-csac", "miscoverage", "alpha"),
+                            ("results/baselines/hopper-medium-td3bc", "q_weight", "bc_alpha")):
+        with open(os.path.join(ROOT, rel, "config.json")) as f:
+            recorded = json.load(f)
+        assert old in recorded["algo_config"] and field not in recorded["algo_config"]
+        cfg = run_lib.config_from_json(recorded["algo"], recorded["algo_config"]).validate()
+        assert getattr(cfg, field) == recorded["algo_config"][old]
