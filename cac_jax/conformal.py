@@ -29,6 +29,27 @@ def _static_fraction(alpha) -> Fraction:
     return Fraction(str(alpha) if isinstance(alpha, float) else alpha).limit_denominator(_MAX_DENOMINATOR)
 
 
+def _rank_of_fraction(n, frac: Fraction):
+    """(n + 1) - floor((n + 1) p / q) for alpha = p / q, i.e. ceil((n + 1)(1 - alpha)), in integers.
+
+    n: a Python int or an int32 array; `//` and `%` mean the same for both, so host code and traced
+    code share this one formula. N = a q + b gives floor(N p / q) = a p + floor(b p / q), which
+    keeps every intermediate far below the int32 limit (b p < q p <= 10**8).
+    """
+    p, q = frac.numerator, frac.denominator
+    big_n = n + 1
+    return big_n - ((big_n // q) * p + ((big_n % q) * p) // q)
+
+
+def static_rank(n: int, alpha) -> int:
+    """k = ceil((n + 1)(1 - alpha)) as a Python int, for a Python n and alpha.
+
+    The same rule as `conformal_rank` (alpha read as the decimal it prints as), for host code and
+    for ranks that must be known while tracing (array shapes, static arguments).
+    """
+    return int(_rank_of_fraction(int(n), _static_fraction(alpha)))
+
+
 def conformal_rank(n, alpha):
     """k = ceil((n + 1)(1 - alpha)), the 1-based rank of the conformal threshold.
 
@@ -36,21 +57,39 @@ def conformal_rank(n, alpha):
     Returns int32 with n's shape. k > n means the threshold is +inf.
     """
     n = jnp.asarray(n, jnp.int32)
-    big_n = n + 1
     if isinstance(alpha, (float, int, Fraction)) and not isinstance(alpha, bool):
-        frac = _static_fraction(alpha)
-        p, q = frac.numerator, frac.denominator
-        # floor(N p / q) without overflow: N = a q + b  ->  a p + floor(b p / q).
-        floor_na = (big_n // q) * p + ((big_n % q) * p) // q
-    else:
-        alpha = jnp.asarray(alpha, jnp.float32)
-        prod = big_n.astype(jnp.float32) * alpha
-        nearest = jnp.round(prod)
-        # float32 error of (N * alpha) is a few ulps of the product; within that band the user
-        # meant the integer (alpha = 0.18 with N = 1000 means exactly 180).
-        guard = 8.0 * jnp.finfo(jnp.float32).eps * jnp.maximum(prod, 1.0)
-        floor_na = jnp.where(jnp.abs(prod - nearest) <= guard, nearest, jnp.floor(prod)).astype(jnp.int32)
+        return _rank_of_fraction(n, _static_fraction(alpha))
+    big_n = n + 1
+    alpha = jnp.asarray(alpha, jnp.float32)
+    prod = big_n.astype(jnp.float32) * alpha
+    nearest = jnp.round(prod)
+    # float32 error of (N * alpha) is a few ulps of the product; within that band the user
+    # meant the integer (alpha = 0.18 with N = 1000 means exactly 180).
+    guard = 8.0 * jnp.finfo(jnp.float32).eps * jnp.maximum(prod, 1.0)
+    floor_na = jnp.where(jnp.abs(prod - nearest) <= guard, nearest, jnp.floor(prod)).astype(jnp.int32)
     return big_n - floor_na
+
+
+def kth_smallest(scores, k, mask=None):
+    """The k-th smallest (1-based) valid score along the last axis, +inf when k > n.
+
+    scores: [..., m] (padded entries allowed when `mask` is given); k: int or int array of shape
+    [...]; mask: optional [..., m] bool, True for valid entries, n = mask.sum(-1) (else n = m).
+    Sort and index, not a library quantile: `np.quantile(..., method="higher")` at level k/n picks
+    the (k+1)-th value and `jnp.quantile` clips levels above 1. Works under jit and vmap.
+    """
+    scores = jnp.asarray(scores, jnp.float32)
+    if mask is None:
+        n = scores.shape[-1]
+        sorted_scores = jnp.sort(scores, axis=-1)
+    else:
+        mask = jnp.asarray(mask, bool)
+        n = jnp.sum(mask, axis=-1)
+        sorted_scores = jnp.sort(jnp.where(mask, scores, jnp.inf), axis=-1)
+    k = jnp.asarray(k, jnp.int32)
+    index = jnp.clip(k - 1, 0, scores.shape[-1] - 1)
+    value = jnp.take_along_axis(sorted_scores, index[..., None], axis=-1)[..., 0]
+    return jnp.where(k > n, jnp.inf, value)
 
 
 def conformal_quantile(scores, alpha, mask=None):
@@ -62,18 +101,8 @@ def conformal_quantile(scores, alpha, mask=None):
     Returns a scalar: the k-th smallest valid score, k = ceil((n+1)(1-alpha)), or +inf if k > n.
     Works under jit and vmap.
     """
-    scores = jnp.asarray(scores, jnp.float32)
-    if mask is None:
-        n = scores.shape[-1]
-        sorted_scores = jnp.sort(scores, axis=-1)
-    else:
-        mask = jnp.asarray(mask, bool)
-        n = jnp.sum(mask, axis=-1)
-        sorted_scores = jnp.sort(jnp.where(mask, scores, jnp.inf), axis=-1)
-    k = conformal_rank(n, alpha)
-    index = jnp.clip(k - 1, 0, scores.shape[-1] - 1)
-    value = jnp.take_along_axis(sorted_scores, jnp.asarray(index)[..., None], axis=-1)[..., 0]
-    return jnp.where(k > n, jnp.inf, value)
+    n = jnp.shape(scores)[-1] if mask is None else jnp.sum(jnp.asarray(mask, bool), axis=-1)
+    return kth_smallest(scores, conformal_rank(n, alpha), mask)
 
 
 def min_calibration_size(alpha) -> int:
@@ -140,9 +169,9 @@ def coverage_distribution(n: int, alpha: float):
 
     Returns (a, b, mean) with mean = k / (n + 1) in [1 - alpha, 1 - alpha + 1/(n+1)).
     """
-    k = int(conformal_rank(n, alpha))
+    k = static_rank(n, alpha)
     return k, n + 1 - k, k / (n + 1)
 
 
-__all__ = ["conformal_rank", "conformal_quantile", "min_calibration_size", "residual_scores",
+__all__ = ["conformal_rank", "static_rank", "kth_smallest", "conformal_quantile", "min_calibration_size", "residual_scores",
            "calibration_scores", "calibrate", "empirical_coverage", "coverage_distribution"]

@@ -58,21 +58,12 @@ DEFAULT_P_MIN = 1e-3  # goodness-of-fit p-values below this reject
 # --- (a) Theorem 1: random splits ----------------------------------------------------------------
 
 
-def host_rank(n: int, alpha) -> int:
-    """k = ceil((n + 1)(1 - alpha)) as a Python int in exact rationals (alpha read as the decimal it
-    prints as), usable at trace time; the same rule as `conformal.conformal_rank`."""
-    from fractions import Fraction
-    return math.ceil((n + 1) * (1 - Fraction(str(alpha))))
-
-
 def shifted_quantile(cal_scores, alpha, rank_offset=0):
     """The split-conformal threshold (rank_offset=0: `conformal.conformal_quantile`, the code under
     test) or a deliberately wrong one, the (k + rank_offset)-th smallest score (+inf beyond n).
     rank_offset may be traced (one compiled program serves every offset)."""
-    n = cal_scores.shape[-1]
-    k = host_rank(n, alpha) + jnp.asarray(rank_offset, jnp.int32)
-    shifted = jnp.sort(cal_scores)[jnp.clip(k - 1, 0, n - 1)]
-    shifted = jnp.where(k > n, jnp.inf, shifted)
+    k = conformal.static_rank(cal_scores.shape[-1], alpha) + jnp.asarray(rank_offset, jnp.int32)
+    shifted = conformal.kth_smallest(cal_scores, k)
     return jnp.where(rank_offset == 0, conformal.conformal_quantile(cal_scores, alpha), shifted)
 
 
@@ -97,7 +88,7 @@ def split_coverage(key, scores, n_calib: int, num_splits: int, alpha: float, ran
 
 def beta_law(n: int, alpha: float):
     """(a, b) of Beta(k, n + 1 - k), the coverage law given the calibration set."""
-    k = host_rank(n, alpha)
+    k = conformal.static_rank(n, alpha)
     return k, n + 1 - k
 
 

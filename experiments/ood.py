@@ -35,7 +35,7 @@ import numpy as np
 from scipy import stats
 from scipy.spatial import cKDTree
 
-from cac_jax import groups as grp
+from cac_jax import conformal, groups as grp
 from experiments import coverage as cv
 
 
@@ -59,7 +59,7 @@ def knn_local_width(cal_features, cal_scores, queries, k: int = 100, alpha: floa
     tree = cKDTree(np.asarray(cal_features, np.float64))
     _, idx = tree.query(np.asarray(queries, np.float64), k=k)
     idx = idx.reshape(len(queries), k)
-    rank = cv.host_rank(k, alpha)
+    rank = conformal.static_rank(k, alpha)
     if rank > k:
         return np.full(len(queries), np.inf)
     return np.sort(np.asarray(cal_scores)[idx], axis=1)[:, rank - 1]
@@ -110,7 +110,7 @@ def ood_study(run: "cv.RunArtifacts", scales=(0.25, 0.5, 1.0, 2.0, 4.0), per_sca
     ref_act = np.asarray(policy(params, jnp.asarray(ref_obs)))
 
     # widths: marginal, group-conditional, kNN-local
-    q_alpha = float(cv.conformal.conformal_quantile(cal_scores, alpha))
+    q_alpha = float(conformal.conformal_quantile(cal_scores, alpha))
     own = getattr(run.state, "groups", None)
     spec = own if own is not None else grp.kmeans_groups(jax.random.PRNGKey(seed), train.observations, train.actions,
                                                          num_clusters)

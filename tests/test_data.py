@@ -15,8 +15,8 @@ from cac_jax.data import (DATASET_NAMES, ENV_OF_DATASET, KINDS, DatasetError, ca
                           episode_ids_from_flags, load_d4rl_hdf5, load_dataset, load_minari,
                           min_calib_size, read_d4rl_metadata, set_dataset_maker, split_by_episode,
                           write_d4rl_hdf5)
+from cac_jax import conformal
 from cac_jax.data import hdf5_d4rl
-from cac_jax.data.split import conformal_rank_exact
 from cac_jax.types import Dataset, OfflineData
 
 # ------------------------------------------------------------------------------------------ helpers
@@ -634,8 +634,8 @@ def test_min_calib_size_golden():
 def test_conformal_rank_avoids_float_trap():
     naive = math.ceil((999 + 1) * (1 - 0.18))
     assert naive == 821  # the floating-point trap: 1000 * 0.8200000000000001
-    assert conformal_rank_exact(999, 0.18) == 820
-    assert conformal_rank_exact(9, 0.1) == 9 and conformal_rank_exact(8, 0.1) == 9
+    assert conformal.static_rank(999, 0.18) == 820
+    assert conformal.static_rank(9, 0.1) == 9 and conformal.static_rank(8, 0.1) == 9
 
 
 @pytest.mark.parametrize("alpha", ["0.001", "0.01", "0.02", "0.03", "0.05", "0.07", "0.1", "0.15",
@@ -644,4 +644,4 @@ def test_conformal_rank_avoids_float_trap():
 def test_min_calib_size_matches_brute_force(alpha):
     n = min_calib_size(float(alpha))
     assert n == brute_min_calib_size(alpha)
-    assert conformal_rank_exact(n, float(alpha)) <= n and (n == 1 or conformal_rank_exact(n - 1, float(alpha)) > n - 1)
+    assert conformal.static_rank(n, float(alpha)) <= n and (n == 1 or conformal.static_rank(n - 1, float(alpha)) > n - 1)

@@ -20,21 +20,9 @@ def _exact(x) -> Fraction:
     """A float as the decimal number it prints as (0.1 -> 1/10, not 0.1000000000000000055...).
 
     The user means the decimal they typed; reading the binary value instead would move boundaries
-    such as ceil(10 * 0.9) by one.
+    such as ceil(10 * 0.9) by one. (The conformal rank reads alpha the same way: `cac_jax.conformal`.)
     """
     return x if isinstance(x, Fraction) else Fraction(str(x))
-
-
-def conformal_rank_exact(n: int, alpha) -> int:
-    """k = ceil((n + 1)(1 - alpha)), computed exactly (the split-conformal order statistic).
-
-    Plain-Python twin of `cac_jax.conformal.conformal_rank` (which also takes traced arrays); both
-    read alpha as the decimal it prints as.
-
-    Float arithmetic gets this wrong for many pairs: for n = 999, alpha = 0.18 the float product is
-    820.0000000000001 and its ceil 821, while the exact value is 820.
-    """
-    return math.ceil((n + 1) * (1 - _exact(alpha)))
 
 
 # The smallest calibration set with a finite threshold: one definition, in cac_jax.conformal.
