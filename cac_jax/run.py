@@ -103,10 +103,11 @@ def config_from_json(algo: str, fields: dict):
     return dataclasses.replace(base, **clean)
 
 
-def reload_run(run_dir: str, dataset: Dataset = None) -> ReloadedRun:
+def reload_run(run_dir: str, dataset: Dataset = None, make_missing=None) -> ReloadedRun:
     """Rebuild the run in `run_dir` (written by `experiments.train`) and restore its newest readable
     checkpoint. dataset: the data (default: loaded from the name config.json records; the checkpoint's
-    dataset hash is not re-checked here, `experiments.train --resume` does that)."""
+    dataset hash is not re-checked here, `experiments.train --resume` does that); make_missing: passed
+    to `load_dataset` (e.g. `cac_jax.generation.make.make_missing`; default: a missing dataset is an error)."""
     import json
     import os
 
@@ -120,7 +121,7 @@ def reload_run(run_dir: str, dataset: Dataset = None) -> ReloadedRun:
     with open(os.path.join(run_dir, "config.json")) as f:
         config = json.load(f)
     algo_cfg = config_from_json(config["algo"], config["algo_config"])
-    dataset = load_dataset(config["env"]) if dataset is None else dataset
+    dataset = load_dataset(config["env"], make_missing=make_missing) if dataset is None else dataset
     run = build_run(config["algo"], algo_cfg, dataset, calib_ratio=config["calib_ratio"],
                     split_seed=config["split_seed"])
     trainer = make_trainer(run.agent, TrainConfig(**config["train"]))

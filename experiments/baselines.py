@@ -38,7 +38,7 @@ def copy_small_files(run_dir: str, dest: str) -> None:
 
 def behavior_cell(env: str) -> str:
     try:
-        from cac_jax.data.generate import read_card
+        from cac_jax.data.identity import read_card
         card = read_card(env)
     except (FileNotFoundError, OSError, ValueError):
         return "no card"

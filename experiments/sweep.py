@@ -205,9 +205,8 @@ def lcb_policy_coverage(config, traced, states, policy_params, agent_policy, obs
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
-    from experiments.make_dataset import install_maker
+    from cac_jax.generation.make import make_missing
     from experiments.train import parse_overrides
-    install_maker()
     try:
         axes = dict(parse_axis(a) for a in args.axis)
         config = agents.get_config(args.algo, **parse_overrides(args.set, agents.get_config(args.algo))).validate()
@@ -221,7 +220,7 @@ def main(argv=None):
             raise ValueError(f"--eval-every={eval_every} must be a multiple of --log-every and divide --steps")
         train_cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, calib_every=args.calib_every,
                                 log_every=args.log_every).validate()
-        dataset = load_dataset(args.env)
+        dataset = load_dataset(args.env, make_missing=make_missing)
         run = build_run(args.algo, config, dataset, calib_ratio=args.calib_ratio, split_seed=args.split_seed)
         validate_data(run.agent, train_cfg, run.data)
         if hparams:

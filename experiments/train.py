@@ -38,6 +38,7 @@ from cac_jax.data import load_dataset
 from cac_jax.data.identity import check_same_dataset, dataset_record
 from cac_jax.data.registry import ENV_OF_DATASET
 from cac_jax.data.validate import ENV_DIMS
+from cac_jax.generation.make import make_missing  # a missing project dataset is generated
 from cac_jax.train import RunState, TrainConfig, make_trainer, validate_data
 from experiments.plots import plot_run
 
@@ -214,7 +215,7 @@ def prepare(args):
     preset = agents.get_config(args.algo)
     algo_cfg = agents.get_config(args.algo, **parse_overrides(args.set, preset)).validate()
     env_name = eval_env_of(args)
-    dataset = load_dataset(args.env)
+    dataset = load_dataset(args.env, make_missing=make_missing)
     check_eval_env(env_name, dataset, args.env)
     run = build_run(args.algo, algo_cfg, dataset, calib_ratio=args.calib_ratio, split_seed=args.split_seed)
     agent, data, stats = run.agent, run.data, run.obs_stats
@@ -325,8 +326,6 @@ def main(argv=None):
     if args.eval_episodes is None:
         from cac_jax.evaluate import resolve_backend
         args.eval_episodes = 100 if resolve_backend(args.eval_backend) == "mjx" else 10
-    from experiments.make_dataset import install_maker
-    install_maker()  # a missing project dataset is generated from the committed behavior policies
     try:
         train_cfg, chunk, algo_cfg, env_name, data, stats, agent = prepare(args)
     except (ValueError, FileNotFoundError) as err:

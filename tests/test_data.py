@@ -10,12 +10,12 @@ import h5py
 import numpy as np
 import pytest
 
+from cac_jax import conformal
 from cac_jax.data import (DATASET_NAMES, ENV_OF_DATASET, KINDS, DatasetError, cac_data_dir,
                           concatenate, dataset_path, dataset_to_arrays, env_of,
                           episode_ids_from_flags, load_d4rl_hdf5, load_dataset, load_minari,
-                          min_calib_size, read_d4rl_metadata, set_dataset_maker, split_by_episode,
+                          min_calib_size, read_d4rl_metadata, split_by_episode,
                           write_d4rl_hdf5)
-from cac_jax import conformal
 from cac_jax.data import hdf5_d4rl
 from cac_jax.types import Dataset, OfflineData
 
@@ -489,9 +489,7 @@ def cache(tmp_path, monkeypatch):
     monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "no-cards"))
     monkeypatch.setenv("CAC_DATA", str(tmp_path / "cache"))
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    previous = set_dataset_maker(None)
-    yield tmp_path / "cache"
-    set_dataset_maker(previous)
+    return tmp_path / "cache"
 
 
 def _maker_writing(episodes, calls):
@@ -513,13 +511,9 @@ def test_project_dataset_missing_then_made(cache):
     assert len(calls) == 1  # present now: not made again
 
 
-def test_registered_maker(cache):
-    calls = []
-    set_dataset_maker(_maker_writing(make_episodes([3, 3], ["terminal", "timeout"]), calls))
-    assert load_dataset("hopper-expert").size == 6 and calls[0][0] == "hopper-expert"
-    set_dataset_maker(lambda name, path: None)  # a maker that forgets to write
+def test_maker_that_does_not_write_is_an_error(cache):
     with pytest.raises(FileNotFoundError, match="did not create"):
-        load_dataset("hopper-random")
+        load_dataset("hopper-random", make_missing=lambda name, path: None)
 
 
 def test_project_dataset_checks_env_dims(cache):

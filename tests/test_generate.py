@@ -1,20 +1,21 @@
-"""The dataset generator: deterministic rollouts of committed policies, level choice, medium-replay."""
+"""The dataset generator (cac_jax.generation): deterministic rollouts of committed policies, level choice, medium-replay."""
 import json
 
 import numpy as np
 import pytest
 
-from cac_jax.data import generate, load_dataset
+from cac_jax.data import load_dataset
+from cac_jax.generation import behavior, cards, make, policies, rollout
 
 
 @pytest.fixture(scope="module")
 def medium():
-    params, digest, info = generate.load_policy("hopper", "medium")
-    return params, generate.behavior_policy_fn("hopper", tuple(info["hidden"]))
+    params, digest, info = policies.load_policy("hopper", "medium")
+    return params, policies.behavior_policy_fn("hopper", tuple(info["hidden"]))
 
 
 def test_committed_policy_hash_matches_its_card(medium):
-    _, digest, info = generate.load_policy("hopper", "medium")
+    _, digest, info = policies.load_policy("hopper", "medium")
     assert digest == info["sha256"]
 
 
@@ -23,10 +24,9 @@ def test_numpy_actor_matches_the_jax_policy_and_rows_are_independent(medium):
     action is the same bits whatever batch it is computed in."""
     import jax.numpy as jnp
 
-    from cac_jax.data import rollout
     params, policy = medium
     obs = np.random.default_rng(0).normal(size=(16, 11)).astype(np.float32)
-    actor = rollout.NumpyActor(generate.actor_spec(params)["params"])
+    actor = rollout.NumpyActor(policies.actor_spec(params)["params"])
     batch = actor.act(obs, None)
     np.testing.assert_allclose(batch, np.asarray(policy(params, jnp.asarray(obs))), atol=1e-5)
     rows = np.concatenate([actor.act(obs[i:i + 1], None) for i in range(16)])
@@ -35,7 +35,6 @@ def test_numpy_actor_matches_the_jax_policy_and_rows_are_independent(medium):
 
 
 def test_exact_products_do_not_depend_on_the_summation_order():
-    from cac_jax.data import rollout
     rng = np.random.default_rng(1)
     w = rng.normal(size=(256, 40)).astype(np.float32) * 0.1
     x = np.maximum(rng.normal(size=(5, 256)), 0.0) * 3
@@ -52,10 +51,10 @@ def test_exact_products_do_not_depend_on_the_summation_order():
 
 def test_gym_rollout_bytes_do_not_depend_on_the_number_of_processes(medium, tmp_path, monkeypatch):
     params, _ = medium
-    a = generate.rollout_gym("hopper", params, 120, 4, seed=3, workers=1, show_progress=False)
-    b = generate.rollout_gym("hopper", params, 120, 4, seed=3, workers=2, show_progress=False)
-    c = generate.rollout_gym("hopper", params, 60, 2, seed=3, workers=2, show_progress=False)
-    d = generate.rollout_gym("hopper", params, 120, 4, seed=4, workers=2, show_progress=False)
+    a = policies.rollout_gym("hopper", params, 120, 4, seed=3, workers=1, show_progress=False)
+    b = policies.rollout_gym("hopper", params, 120, 4, seed=3, workers=2, show_progress=False)
+    c = policies.rollout_gym("hopper", params, 60, 2, seed=3, workers=2, show_progress=False)
+    d = policies.rollout_gym("hopper", params, 120, 4, seed=4, workers=2, show_progress=False)
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
         np.testing.assert_array_equal(a[k][:60], c[k], err_msg=k)  # streams are seeded one by one
@@ -73,8 +72,8 @@ def test_gym_rollout_bytes_do_not_depend_on_the_number_of_processes(medium, tmp_
     # the written file loads through the normal loader, with its card (and hash) in metadata/
     from cac_jax.data import identity
     monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "cards"))
-    card = generate.write_dataset("hopper-medium", a, {"recipe": "test"}, path=tmp_path / "h.hdf5",
-                                  ends_of_streams=generate.stream_ends(120, 4), host={"seconds": 1.0})
+    card = cards.write_dataset("hopper-medium", a, {"recipe": "test"}, path=tmp_path / "h.hdf5",
+                                  ends_of_streams=cards.stream_ends(120, 4), host={"seconds": 1.0})
     ds = load_dataset(str(tmp_path / "h.hdf5"), env="hopper")
     assert ds.size == 120 and card["transitions"] == 120
     assert card["episodes"] == int(np.max(np.asarray(ds.episode_ids))) + 1
@@ -93,7 +92,7 @@ def test_card_statistics_keep_stream_fragments_apart():
     term[1007] = True
     tout[1014] = True  # stream B cut
     data = {"rewards": np.ones(n, np.float32), "terminals": term, "timeouts": tout}
-    stats = generate.card_statistics("hopper", data, ends_of_streams=[1004, 1014])
+    stats = cards.card_statistics("hopper", data, ends_of_streams=[1004, 1014])
     assert stats["episodes"] == 4 and stats["complete_episodes"] == 2
     assert stats["return_mean"] == 501.5 and stats["return_min"] == 3.0 and stats["return_max"] == 1000.0
     assert stats["terminals"] == 1 and stats["timeouts"] == 1
@@ -102,7 +101,7 @@ def test_card_statistics_keep_stream_fragments_apart():
     assert frag["count"] == 2 and frag["transitions"] == 12
     assert frag["return_min"] == 5.0 and frag["return_max"] == 7.0
     # without the stream ends, the short timeout at row 1004 looks like a (short) time limit
-    assert generate.card_statistics("hopper", data)["fragments"]["count"] == 1
+    assert cards.card_statistics("hopper", data)["fragments"]["count"] == 1
 
 
 def test_remade_dataset_is_checked_against_its_card(tmp_path, monkeypatch, capsys):
@@ -112,18 +111,18 @@ def test_remade_dataset_is_checked_against_its_card(tmp_path, monkeypatch, capsy
     monkeypatch.setenv("CAC_DATA", str(tmp_path / "cache"))
     monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "cards"))
     kw = dict(transitions=40, num_streams=2, workers=2, show_progress=False, reference_episodes=3)
-    card = make_dataset.make_named("hopper-random", **kw)
+    card = make.make_named("hopper-random", **kw)
     card_file = tmp_path / "cards" / "hopper-random.json"
     assert json.loads(card_file.read_text())["content_sha256"] == card["content_sha256"]
     assert card["reference_return"]["stochastic"]["episodes"] == 3
     assert "seconds" in json.loads((tmp_path / "cache" / "datasets" / "hopper-random.host.json").read_text())
     assert make_dataset.main(["hopper-random", "--verify"]) == 0
-    again = make_dataset.make_named("hopper-random", workers=1, **{k: v for k, v in kw.items() if k != "workers"})
+    again = make.make_named("hopper-random", workers=1, **{k: v for k, v in kw.items() if k != "workers"})
     assert again["content_sha256"] == card["content_sha256"] and "matches" in capsys.readouterr().out
     # a card recording other bytes: the remade file is reported, the card is left alone
     card_file.write_text(json.dumps({**card, "content_sha256": "0" * 64}))
-    with pytest.raises(make_dataset.IdentityMismatch, match="0" * 64):
-        make_dataset.make_named("hopper-random", **kw)
+    with pytest.raises(make.IdentityMismatch, match="0" * 64):
+        make.make_named("hopper-random", **kw)
     assert json.loads(card_file.read_text())["content_sha256"] == "0" * 64
     assert make_dataset.main(["hopper-random", "--verify"]) == 2
     assert "make dataset ENV=hopper-random" in capsys.readouterr().err
@@ -131,14 +130,14 @@ def test_remade_dataset_is_checked_against_its_card(tmp_path, monkeypatch, capsy
 
 def test_choose_levels_and_replay_until():
     snaps = [(0, None, None), (10, None, 100.0), (20, None, 310.0), (30, None, 500.0), (40, None, 900.0)]
-    run = generate.BehaviorRun(snaps, None, None, 0.0)
-    assert generate.choose_levels(run) == (0, 2, 4)  # 310 is nearest 900 / 3
+    run = behavior.BehaviorRun(snaps, None, None, 0.0)
+    assert behavior.choose_levels(run) == (0, 2, 4)  # 310 is nearest 900 / 3
     t, e = 5, 2
-    buf = generate.Buffer(*(np.zeros((t, e) + s, dt) for s, dt in
+    buf = behavior.Buffer(*(np.zeros((t, e) + s, dt) for s, dt in
                             [((3,), np.float32), ((1,), np.float32), ((), np.float32), ((3,), np.float32),
                              ((), bool), ((), bool), ((2,), np.float32), ((2,), np.float32)]))
     buf = buf._replace(rewards=np.arange(t * e, dtype=np.float32).reshape(t, e))
-    out = generate.replay_until(buf, env_steps=6, num_envs=e)  # 3 vector steps
+    out = behavior.replay_until(buf, env_steps=6, num_envs=e)  # 3 vector steps
     np.testing.assert_array_equal(out["rewards"], [0, 2, 4, 1, 3, 5])  # env stream by env stream
     np.testing.assert_array_equal(out["timeouts"], [False, False, True, False, False, True])
 
@@ -149,30 +148,28 @@ def test_medium_replay_rebuild_repeats_the_run_and_checks_the_medium_hash(tmp_pa
     reproduce must be refused."""
     import dataclasses
 
-    from experiments import make_dataset
-
     from cac_jax.data import identity
 
-    monkeypatch.setattr(generate, "POLICIES_DIR", str(tmp_path / "policies"))
+    monkeypatch.setattr(policies, "POLICIES_DIR", str(tmp_path / "policies"))
     monkeypatch.setattr(identity, "CARDS_DIR", str(tmp_path / "cards"))
     monkeypatch.setenv("CAC_DATA", str(tmp_path / "cache"))
-    cfg = generate.BehaviorConfig(env="hopper", num_envs=2, env_steps=400, start_steps=100, updates_per_step=1,
+    cfg = behavior.BehaviorConfig(env="hopper", num_envs=2, env_steps=400, start_steps=100, updates_per_step=1,
                                   batch_size=32, snapshot_every=100, eval_episodes=1, hidden=(16, 16))
-    run = generate.train_behavior_gym(cfg, out_dir=None, progress=False)
+    run = behavior.train_behavior_gym(cfg, out_dir=None, progress=False)
     info = {"hidden": [16, 16], "behavior_config": dataclasses.asdict(cfg), "train_backend": "gym"}
     steps, params, _ = run.snapshots[2]
     assert steps == 200
-    generate.save_policy(generate.policy_path("hopper", "medium"), params, {**info, "env_steps": steps})
-    card = make_dataset.rebuild_medium_replay("hopper", path=tmp_path / "mr.hdf5")
-    got = make_dataset.read_arrays(tmp_path / "mr.hdf5")
-    want = generate.replay_until(run.buffer, 200, cfg.num_envs)
+    policies.save_policy(policies.policy_path("hopper", "medium"), params, {**info, "env_steps": steps})
+    card = make.rebuild_medium_replay("hopper", path=tmp_path / "mr.hdf5")
+    got = make.read_arrays(tmp_path / "mr.hdf5")
+    want = behavior.replay_until(run.buffer, 200, cfg.num_envs)
     assert card["transitions"] == 200
     for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
         np.testing.assert_array_equal(got[k], want[k])
     # the 300-step parameters claimed as the 200-step medium: the re-run cannot reproduce them
-    generate.save_policy(generate.policy_path("hopper", "medium"), run.snapshots[3][1], {**info, "env_steps": 200})
+    policies.save_policy(policies.policy_path("hopper", "medium"), run.snapshots[3][1], {**info, "env_steps": 200})
     with pytest.raises(ValueError, match="did not repeat"):
-        make_dataset.rebuild_medium_replay("hopper", path=tmp_path / "bad.hdf5")
+        make.rebuild_medium_replay("hopper", path=tmp_path / "bad.hdf5")
 
 
 def test_snapshot_run_is_cut_where_the_stop_rule_fires(tmp_path):
@@ -181,18 +178,18 @@ def test_snapshot_run_is_cut_where_the_stop_rule_fires(tmp_path):
     import dataclasses
 
     out = str(tmp_path)
-    generate.save_snapshot(out, 0, {"w": np.zeros(2)}, None, 0.0)
-    generate.save_snapshot(out, 10, {"w": np.full(2, -1.0)}, 999.0, 1.0)  # an older run, overwritten below
+    behavior.save_snapshot(out, 0, {"w": np.zeros(2)}, None, 0.0)
+    behavior.save_snapshot(out, 10, {"w": np.full(2, -1.0)}, 999.0, 1.0)  # an older run, overwritten below
     curve = [(0, None, 0.0), (10, 100.0, 5.0), (20, 250.0, 11.0), (30, 420.0, 16.0), (40, 380.0, 22.0), (50, 500.0, 27.0)]
     for steps, ret, sec in curve:
-        generate.save_snapshot(out, steps, {"w": np.full(2, float(steps))}, ret, sec)
-    cfg = generate.BehaviorConfig(env="hopper", num_envs=2, env_steps=50, start_steps=10, snapshot_every=10)
-    run = generate.load_snapshot_run(dataclasses.replace(cfg, stop_at_return=400.0), out)
+        behavior.save_snapshot(out, steps, {"w": np.full(2, float(steps))}, ret, sec)
+    cfg = behavior.BehaviorConfig(env="hopper", num_envs=2, env_steps=50, start_steps=10, snapshot_every=10)
+    run = behavior.load_snapshot_run(dataclasses.replace(cfg, stop_at_return=400.0), out)
     assert [s for s, _, _ in run.snapshots] == [0, 10, 20, 30] and run.seconds == 16.0
     np.testing.assert_array_equal(run.snapshots[-1][1]["w"], [30.0, 30.0])
     assert run.buffer is None
-    run = generate.load_snapshot_run(dataclasses.replace(cfg, max_seconds=20.0), out)
+    run = behavior.load_snapshot_run(dataclasses.replace(cfg, max_seconds=20.0), out)
     assert run.snapshots[-1][0] == 40  # the first snapshot taken after 20 s
-    assert generate.load_snapshot_run(cfg, out).snapshots[-1][0] == 50
+    assert behavior.load_snapshot_run(cfg, out).snapshots[-1][0] == 50
     with pytest.raises(FileNotFoundError, match="curve.csv"):
-        generate.load_snapshot_run(cfg, str(tmp_path / "none"))
+        behavior.load_snapshot_run(cfg, str(tmp_path / "none"))

@@ -1,7 +1,7 @@
 """Soft Actor-Critic with twin Q and target Q networks (Haarnoja et al. 2018, v2 form).
 
 Offline, this is the paper's "SAC" column; online (with a replay buffer) it is what
-`cac_jax.data.generate` trains behavior policies with. The critic update takes an optional
+`cac_jax.generation.behavior` trains behavior policies with. The critic update takes an optional
 `critic_penalty(params, q_data [2, B], state, batch, key) -> (scalar, metrics)`, which is how CQL reuses every
 other piece of this module unchanged.
 """

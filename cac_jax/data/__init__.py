@@ -5,11 +5,12 @@ Everything here is numpy on the host; nothing is compiled. Typical use:
     from cac_jax.data import load_dataset, split_by_episode
     data = split_by_episode(load_dataset("hopper-medium"), calib_ratio=0.1, seed=0)
 
-The dataset generator (behavior-policy rollouts) lives in its own module above agents and envs and
-is not imported here; it plugs into `load_dataset` through `set_dataset_maker`.
+A leaf: nothing here imports cac_jax.agents, envs, evaluate or generation. The dataset generator
+(behavior policies, rollouts) is `cac_jax.generation`, above agents and envs; a caller that wants a
+missing project dataset made passes it explicitly, `load_dataset(name, make_missing=...)`.
 
 The names below are imported on first use (PEP 562), so that importing one submodule (e.g. the
-JAX-free `cac_jax.data.rollout` in a rollout worker process) does not import all of them.
+JAX-free `cac_jax.data.names` in the generator's command line) does not import all of them.
 """
 import importlib
 
@@ -17,11 +18,11 @@ _EXPORTS = {
     "build": ("concatenate", "dataset_to_arrays", "episode_ids_from_flags", "episode_lengths",
               "make_dataset", "renumber_episodes", "take_rows"),
     "hdf5_d4rl": ("load_d4rl_hdf5", "read_d4rl_metadata", "write_d4rl_hdf5"),
-    "identity": ("DatasetIdentityError", "content_sha256", "file_content_sha256"),
+    "identity": ("DatasetIdentityError", "content_sha256", "file_content_sha256", "read_card"),
     "minari": ("load_minari", "local_minari_ids", "resolve_minari"),
+    "names": ("DATASET_NAMES", "ENV_OF_DATASET", "ENVS", "KINDS", "env_of", "kind_of"),
     "paths": ("cac_data_dir", "dataset_path", "datasets_dir", "minari_datasets_dir"),
-    "registry": ("DATASET_NAMES", "ENV_OF_DATASET", "ENVS", "KINDS", "env_of", "load_dataset",
-                 "set_dataset_maker"),
+    "registry": ("load_dataset",),
     "split": ("min_calib_size", "split_by_episode"),
     "validate": ("ACTION_TOL", "ENV_DIMS", "DatasetError", "validate_arrays"),
 }

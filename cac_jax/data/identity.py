@@ -164,12 +164,17 @@ def card_path(name: str) -> Path:
     return Path(CARDS_DIR) / f"{name}.json"
 
 
+def read_card(name: str) -> dict:
+    """The committed card of project dataset `name` (OSError if it has none)."""
+    with open(card_path(name)) as f:
+        return json.load(f)
+
+
 def card_content_sha256(name: str) -> Optional[str]:
     """The content hash the committed card of project dataset `name` records (None: no card, or
     a card made before cards recorded hashes)."""
     try:
-        with open(card_path(name)) as f:
-            return json.load(f).get("content_sha256")
+        return read_card(name).get("content_sha256")
     except (OSError, ValueError):
         return None
 
@@ -213,8 +218,8 @@ def dataset_file(name_or_path) -> Path:
     """The file whose arrays a `load_dataset` argument reads: `<cache>/datasets/<name>.hdf5` for a
     project dataset name, else the path itself (a Minari directory or id is resolved by
     `file_content_sha256`)."""
+    from cac_jax.data.names import ENV_OF_DATASET
     from cac_jax.data.paths import dataset_path
-    from cac_jax.data.registry import ENV_OF_DATASET
     text = str(name_or_path)
     path = Path(text).expanduser()
     if text in ENV_OF_DATASET and not path.exists():

@@ -4,14 +4,14 @@ Project datasets are named '<env>-<kind>' like D4RL's (without D4RL's '-v2'): 3 
 e.g. 'hopper-medium', 'halfcheetah-medium-replay', 'walker2d-medium-expert'. They are generated
 by the project (`make dataset ENV=<name>`) into `<cache>/datasets/<name>.hdf5` in D4RL's layout.
 
-Creating missing datasets on demand: the generator (a separate module, above agents and envs in
-the dependency order, so this leaf module must not import it) registers itself with
+Creating missing datasets on demand: the caller passes what makes them,
 
-    set_dataset_maker(maker)        # maker(name: str, path: pathlib.Path) -> None
+    load_dataset(name, make_missing=maker)        # maker(name: str, path: pathlib.Path) -> None
 
-or a caller passes `make_missing=maker` to `load_dataset`. The maker must write the dataset for
-`name` to `path` (e.g. with `write_d4rl_hdf5`, which is atomic). Without a maker a missing dataset
-raises FileNotFoundError telling the user which make target creates it.
+(the generator's is `cac_jax.generation.make.make_missing`; the generator sits above agents and
+envs in the dependency order, so this leaf package never imports it). The maker must write the
+dataset for `name` to `path` (e.g. with `write_d4rl_hdf5`, which is atomic). Without a maker a
+missing dataset raises FileNotFoundError telling the user which make target creates it.
 """
 from __future__ import annotations
 
@@ -21,46 +21,22 @@ from typing import Callable, Optional
 from cac_jax.data.hdf5_d4rl import load_d4rl_hdf5
 from cac_jax.data.identity import check_project_file
 from cac_jax.data.minari import load_minari, resolve_minari
+from cac_jax.data.names import DATASET_NAMES, ENV_OF_DATASET, ENVS, KINDS, env_of  # noqa: F401 (also importable from here)
 from cac_jax.data.paths import dataset_path
 from cac_jax.data.validate import ACTION_TOL
 from cac_jax.types import Dataset
 
-ENVS: tuple[str, ...] = ("hopper", "halfcheetah", "walker2d")
-KINDS: tuple[str, ...] = ("random", "medium", "expert", "medium-replay", "medium-expert")
-DATASET_NAMES: tuple[str, ...] = tuple(f"{env}-{kind}" for env in ENVS for kind in KINDS)
-ENV_OF_DATASET: dict[str, str] = {f"{env}-{kind}": env for env in ENVS for kind in KINDS}
-
 DatasetMaker = Callable[[str, Path], None]
-_maker: Optional[DatasetMaker] = None
-
-
-def env_of(name: str) -> str:
-    """The env of a project dataset name: 'walker2d-medium-replay' -> 'walker2d'."""
-    try:
-        return ENV_OF_DATASET[name]
-    except KeyError:
-        raise ValueError(f"unknown dataset {name!r}; known: {', '.join(DATASET_NAMES)}") from None
-
-
-def set_dataset_maker(maker: Optional[DatasetMaker]) -> Optional[DatasetMaker]:
-    """Register `maker(name, path)` to create missing project datasets; None unregisters.
-
-    Returns the previous maker, so tests and callers can restore it.
-    """
-    global _maker
-    previous, _maker = _maker, maker
-    return previous
 
 
 def _load_project(name: str, env: str | None, make_missing: Optional[DatasetMaker],
                   action_tol: float | None, accept_foreign: Optional[bool]) -> Dataset:
     path = dataset_path(name)
     if not path.is_file():
-        maker = make_missing if make_missing is not None else _maker
-        if maker is None:
+        if make_missing is None:
             raise FileNotFoundError(f"dataset {name!r} is not generated yet ({path} does not exist); "
                                     f"run: make dataset ENV={name}")
-        maker(name, path)
+        make_missing(name, path)
         if not path.is_file():
             raise FileNotFoundError(f"the dataset maker ran for {name!r} but did not create {path}")
     check_project_file(name, path, accept_foreign)
@@ -77,7 +53,7 @@ def load_dataset(name_or_path, env: str | None = None, *,
       1. an existing file ending .hdf5 / .h5   -> `load_d4rl_hdf5` (D4RL layout)
       2. an existing directory                 -> `load_minari`
       3. a project name in DATASET_NAMES       -> `<cache>/datasets/<name>.hdf5` via `load_d4rl_hdf5`;
-         if missing, `make_missing` (else the registered maker) creates it, else FileNotFoundError
+         if missing, `make_missing(name, path)` creates it when given, else FileNotFoundError
          saying 'run: make dataset ENV=<name>'
       4. a Minari id found under $MINARI_DATASETS_PATH -> `load_minari`
     A path ending .hdf5/.h5 that does not exist, or a name with a '/' (a Minari id) not found

@@ -1,28 +1,19 @@
-"""D4RL-style datasets made by the project itself (DESIGN.md, "How the originals were made").
+"""Behavior-policy training: online SAC whose snapshots become the random / medium / expert policies.
 
-Two stages, both compiled programs on the accelerator:
-
-1. `train_behavior`: online SAC (the library's own `cac_jax.agents.sac` updates, preset
-   "sac-online") in the vmapped MJX env, `num_envs` environments stepping together, a replay buffer
-   that keeps every transition ever collected (it *is* the medium-replay dataset), and actor
-   snapshots every `snapshot_every` env steps, each evaluated. `expert` = the final policy,
-   `medium` = the snapshot whose evaluated return is nearest one third of expert's, `random` =
-   the untrained initial policy.
-2. `rollout`: 1000-step episodes of a committed policy with actions *sampled* from the stochastic
-   policy, independent streams, written as D4RL-layout hdf5 (`infos/qpos`, `infos/qvel`,
-   `metadata/`) into the cache, with a content hash on the dataset's card. The Gymnasium rollout
-   (`rollout_gym`, the backend of every committed card) gives the same bytes on every machine and
-   for any number of processes (see `cac_jax.data.rollout`); `rollout_mjx` (GPU) is deterministic
-   for a seed on one machine only and gives other bytes.
+`train_behavior` (MJX, the vmapped env on an accelerator) and `train_behavior_gym` (Gymnasium's C
+MuJoCo, for machines without a GPU) run the library's own `cac_jax.agents.sac` updates (preset
+"sac-online"), `num_envs` environments stepping together, with a replay buffer that keeps every
+transition ever collected (it *is* the medium-replay dataset, see `replay_until`) and actor
+snapshots every `snapshot_every` env steps, each evaluated. `choose_levels` then picks expert = the
+final policy, medium = the snapshot whose evaluated return is nearest one third of expert's,
+random = the untrained initial policy. Snapshots are written as they are made, so a killed run
+loses nothing it evaluated, and `load_snapshot_run` reads a run back from them.
 """
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
 import time
-from pathlib import Path
 from typing import NamedTuple, Optional
 
 import flax.serialization
@@ -31,14 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from cac_jax.agents import sac
+from cac_jax.generation.policies import params_blob
+from cac_jax.generation.rollout import MAX_EPISODE_STEPS
 from cac_jax.types import Transition
 
-MAX_EPISODE_STEPS = 1000
-POLICIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
-                            "datasets", "policies")
 
-
-@dataclasses.dataclass(frozen=True)
 class BehaviorConfig:
     """env: hopper / halfcheetah / walker2d. num_envs: parallel MJX envs. env_steps: transitions
     collected in total (all envs). start_steps: initial transitions with uniform random actions.
@@ -242,242 +230,6 @@ def replay_until(buffer: Buffer, env_steps: int, num_envs: int) -> dict:
     return out
 
 
-# --- committed behavior policies -----------------------------------------------------------------
-
-
-def policy_path(env: str, level: str) -> str:
-    return os.path.join(POLICIES_DIR, f"{env}-{level}.msgpack")
-
-
-def _params_blob(params) -> bytes:
-    return flax.serialization.msgpack_serialize(jax.tree.map(np.asarray, params))
-
-
-def params_sha256(params) -> str:
-    """The sha256 a committed policy file of these parameters has."""
-    return hashlib.sha256(_params_blob(params)).hexdigest()
-
-
-def save_policy(path: str, params, info: dict) -> str:
-    """Write actor params (msgpack) and a JSON side-car; returns the params' sha256."""
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    blob = _params_blob(params)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(blob)
-    os.replace(tmp, path)
-    digest = hashlib.sha256(blob).hexdigest()
-    with open(path.replace(".msgpack", ".json"), "w") as f:
-        json.dump({**info, "sha256": digest}, f, indent=2)
-    return digest
-
-
-def load_policy(env: str, level: str):
-    """(actor params, sha256, info) of a committed behavior policy."""
-    path = policy_path(env, level)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"no behavior policy {path}; train the {env} behavior policies first with "
-                                f"`make behavior ENV_NAME={env}` (MJX on a GPU, Gymnasium on a CPU)")
-    with open(path, "rb") as f:
-        blob = f.read()
-    with open(path.replace(".msgpack", ".json")) as f:
-        info = json.load(f)
-    return flax.serialization.msgpack_restore(blob), hashlib.sha256(blob).hexdigest(), info
-
-
-def behavior_policy_fn(env_name: str, hidden=(256, 256)):
-    """The policy function matching committed actor params (a SAC tanh-Gaussian actor)."""
-    from cac_jax.data.validate import ENV_DIMS
-    obs_dim, act_dim = ENV_DIMS[env_name]
-    nets = sac.make_networks(dataclasses.replace(sac.PRESETS["sac-online"], hidden=hidden), obs_dim, act_dim)
-    return lambda params, obs, key=None: sac.policy(nets, params, obs, key)
-
-
-# --- rollouts ----------------------------------------------------------------------------------
-
-
-def rollout_mjx(env_name: str, policy, params, num_transitions: int, num_envs: int, seed: int) -> dict:
-    """`num_envs` streams of num_transitions / num_envs steps each, actions sampled from the policy
-    (key=seed), auto-reset at termination or 1000 steps; returns D4RL arrays, stream by stream."""
-    from cac_jax.envs import make_env
-
-    if num_transitions % num_envs:
-        raise ValueError("num_transitions must be a multiple of num_envs")
-    env = make_env(env_name)
-    steps = num_transitions // num_envs
-    reset, env_step = make_env_stepper(env, num_envs)
-    key = jax.random.PRNGKey(seed)
-    reset_key, run_key = jax.random.split(key)
-
-    @jax.jit
-    def run(params, collector):
-        def body(c, t):
-            act_key, env_key = jax.random.split(jax.random.fold_in(run_key, t))
-            actions = policy(params, c.env_state.obs, act_key)
-            return env_step(c, actions, env_key)
-        return jax.lax.scan(body, collector, jnp.arange(steps))[1]
-
-    record = jax.device_get(run(params, reset(reset_key)))
-    out = {name: np.swapaxes(np.asarray(x), 0, 1).reshape((-1,) + np.shape(x)[2:]) for name, x in record.items()}
-    tail = np.zeros((num_envs, steps), bool)
-    tail[:, -1] = True
-    out["timeouts"] = np.logical_or(out["timeouts"], tail.reshape(-1) & ~out["terminals"])
-    return out
-
-
-def actor_spec(params, hidden=(256, 256)) -> dict:
-    """What the JAX-free rollout workers (`cac_jax.data.rollout`) need to evaluate a committed
-    actor: its numpy parameters and the log-std clip range of the SAC preset it was trained with."""
-    cfg = dataclasses.replace(sac.PRESETS["sac-online"], hidden=tuple(hidden))
-    return {"params": jax.tree.map(np.asarray, params), "log_std_min": float(cfg.log_std_min),
-            "log_std_max": float(cfg.log_std_max)}
-
-
-def rollout_gym(env_name: str, params, num_transitions: int, num_streams: int, seed: int,
-                workers: Optional[int] = None, hidden=(256, 256), show_progress: bool = True) -> dict:
-    """The same recipe in Gymnasium (C MuJoCo on the CPU), giving the same bytes on every machine
-    and for any number of worker processes: `num_streams` independent streams (stream i is rows
-    [i * T, (i + 1) * T), T = num_transitions / num_streams), each seeded on its own, the actor in
-    exact numpy float64 (see `cac_jax.data.rollout` for why and how), one process per group of
-    streams (`workers`, default os.cpu_count())."""
-    from cac_jax.data import rollout
-    return rollout.rollout(env_name, actor_spec(params, hidden), num_transitions, num_streams, seed,
-                           workers=workers, show_progress=show_progress)
-
-
-def stream_ends(num_transitions: int, num_streams: int, offset: int = 0) -> np.ndarray:
-    """Row index of the last row of each stream of a rollout laid out stream after stream."""
-    steps = num_transitions // num_streams
-    return offset + steps * np.arange(1, num_streams + 1) - 1
-
-
-def episode_table(arrays: dict, ends_of_streams=None) -> dict:
-    """Every episode of a dataset in row order: {"start", "length", "return" (float64), "kind"},
-    kind 0 = ended by a terminal, 1 = by the 1000-step time limit, 2 = a fragment: the episode
-    still running when its stream was cut (it ends at a row of `ends_of_streams`, or at the last
-    row of the data, without a terminal and before 1000 steps; the file marks it a timeout)."""
-    term = np.asarray(arrays["terminals"]) != 0
-    tout = np.asarray(arrays["timeouts"]) != 0
-    n = term.shape[0]
-    ends = term | tout
-    ends[-1] = True
-    last = np.flatnonzero(ends)
-    start = np.concatenate([[0], last[:-1] + 1])
-    length = last - start + 1
-    rewards = np.asarray(arrays["rewards"], np.float64)
-    ret = np.array([rewards[s:e + 1].sum() for s, e in zip(start, last)]) if n else np.zeros(0)
-    cut = np.zeros(n, bool)
-    cut[-1] = True
-    if ends_of_streams is not None:
-        cut[np.asarray(ends_of_streams, np.int64)] = True
-    kind = np.where(term[last], 0, np.where(length >= MAX_EPISODE_STEPS, 1, np.where(cut[last] | ~tout[last], 2, 1)))
-    return {"start": start, "length": length, "return": ret, "kind": kind}
-
-
-def episode_returns(arrays: dict) -> np.ndarray:
-    """Returns of every episode, fragments included, as the loader splits them."""
-    return episode_table(arrays)["return"]
-
-
-def card_statistics(env: str, arrays: dict, ends_of_streams=None) -> dict:
-    """The card's numbers. Return statistics and the terminal / timeout counts are over complete
-    episodes only; the fragments (each stream's cut-off last episode) are reported apart, because
-    their returns are short by construction and their timeouts are not the env's time limit."""
-    from cac_jax.envs import normalized_score
-
-    t = episode_table(arrays, ends_of_streams)
-    complete = t["kind"] != 2
-    r = t["return"][complete]
-    n = int(complete.sum())
-    std = float(r.std(ddof=1)) if n > 1 else 0.0
-    frag = t["return"][~complete]
-    stats = {"transitions": int(np.shape(arrays["rewards"])[0]), "episodes": int(t["kind"].size),
-             "complete_episodes": n}
-    if n:
-        stats.update({"return_mean": float(r.mean()), "return_std": std, "return_se": std / np.sqrt(n),
-                      "return_min": float(r.min()), "return_max": float(r.max()),
-                      "normalized_mean": float(normalized_score(env, r.mean())),
-                      "episode_length_mean": float(t["length"][complete].mean())})
-    stats.update({"terminals": int(np.sum(t["kind"] == 0)), "timeouts": int(np.sum(t["kind"] == 1)),
-                  "fragments": {"count": int(frag.size), "transitions": int(t["length"][~complete].sum()),
-                                "return_mean": float(frag.mean()) if frag.size else None,
-                                "return_min": float(frag.min()) if frag.size else None,
-                                "return_max": float(frag.max()) if frag.size else None,
-                                "note": "the episode each stream was cut in; marked a timeout in the file, "
-                                        "left out of the statistics above"}})
-    return stats
-
-
-def dataset_card(name: str, arrays: dict, recipe: dict, ends_of_streams=None,
-                 content_sha256: Optional[str] = None) -> dict:
-    """The card's fields (also written into the hdf5's metadata/ group)."""
-    env = name.split("-")[0]
-    card = {"name": name, "env": env, "env_version": "v5"}
-    if content_sha256:
-        card["content_sha256"] = content_sha256
-    return {**card, **recipe, **card_statistics(env, arrays, ends_of_streams)}
-
-
-def d4rl_arrays(arrays: dict) -> dict:
-    """The generator's arrays (qpos / qvel at top level) under D4RL's keys (infos/qpos, infos/qvel)."""
-    main = {k: arrays[k] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")}
-    main["infos/qpos"], main["infos/qvel"] = arrays["qpos"], arrays["qvel"]
-    return main
-
-
-def write_dataset(name: str, arrays: dict, recipe: dict, path: Optional[str] = None, ends_of_streams=None,
-                  write_card: bool = True, host: Optional[dict] = None) -> dict:
-    """Atomically write the D4RL-layout file into the cache, hash its arrays (see
-    `cac_jax.data.identity`; the hash is cached beside the file) and return the card with
-    `content_sha256`; write_card: also write it to datasets/cards/<name>.json.
-
-    host: machine-dependent facts (seconds, host name, ...), written to `<file stem>.host.json`
-    beside the file, never into the card, so regenerating a dataset leaves the git tree unchanged.
-    """
-    from cac_jax.data import identity
-    from cac_jax.data.hdf5_d4rl import write_d4rl_hdf5
-    from cac_jax.data.paths import dataset_path
-
-    path = Path(path or dataset_path(name))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    main = d4rl_arrays(arrays)
-    digest = identity.content_sha256(main)
-    card = dataset_card(name, arrays, recipe, ends_of_streams, digest)
-    write_d4rl_hdf5(path, main, card)
-    identity.remember_sha256(path, digest)
-    if host is not None:
-        write_json(path.with_name(path.stem + ".host.json"), {"name": name, "file": str(path),
-                                                               "content_sha256": digest, **host})
-    if write_card:
-        write_card_file(card)
-    return card
-
-
-def write_json(path, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
-def write_card_file(card: dict) -> None:
-    from cac_jax.data import identity
-    os.makedirs(identity.CARDS_DIR, exist_ok=True)
-    write_json(identity.card_path(card["name"]), card)
-
-
-def read_card(name: str) -> dict:
-    from cac_jax.data import identity
-    with open(identity.card_path(name)) as f:
-        return json.load(f)
-
-
-def concat_arrays(*parts: dict) -> dict:
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-
-
 # --- snapshots and the stop rule -----------------------------------------------------------------
 
 
@@ -529,7 +281,7 @@ def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return, secon
     if out_dir is None:
         return
     os.makedirs(out_dir, exist_ok=True)
-    blob = _params_blob(params)
+    blob = params_blob(params)
     tmp = os.path.join(out_dir, f".snapshot_{steps:08d}.tmp")
     with open(tmp, "wb") as f:
         f.write(blob)
@@ -641,4 +393,3 @@ def train_behavior_gym(cfg: BehaviorConfig, out_dir: Optional[str] = None, progr
     filled = (len(snapshots) - 1) * (cfg.snapshot_every // E)
     host = jax.device_get(jax.tree.map(lambda x: x[:filled], buffer))
     return BehaviorRun(snapshots, Buffer(*(np.asarray(x) for x in host)), cfg, time.time() - start)
-

@@ -1,0 +1,55 @@
+"""The import rules that keep the package layered: data/ is a leaf, generation's workers stay light."""
+import ast
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+ABOVE_DATA = ("cac_jax.agents", "cac_jax.envs", "cac_jax.evaluate", "cac_jax.generation")
+
+
+def _imported_modules(path: pathlib.Path) -> set[str]:
+    """Every module an `import` / `from ... import` anywhere in the file names (functions included)."""
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
+    return names
+
+
+def _is_above_data(module: str) -> bool:
+    return any(module == top or module.startswith(top + ".") for top in ABOVE_DATA)
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "cac_jax" / "data").glob("*.py")), ids=lambda p: p.name)
+def test_data_modules_import_nothing_above_them(path):
+    bad = sorted(m for m in _imported_modules(path) if _is_above_data(m))
+    assert not bad, f"{path.name} imports {bad}: cac_jax.data must stay a leaf (callers pass in what it needs)"
+
+
+def _fresh_modules(code: str) -> set[str]:
+    out = subprocess.run([sys.executable, "-c", code + "\nimport sys; print('\\n'.join(sys.modules))"],
+                         cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return set(out.split())
+
+
+def test_importing_all_of_data_loads_nothing_above_it():
+    """Also what the data modules' own imports pull in (e.g. through cac_jax.types)."""
+    code = ("import importlib, pkgutil, cac_jax.data as d\n"
+            "for m in pkgutil.iter_modules(d.__path__): importlib.import_module(f'cac_jax.data.{m.name}')")
+    loaded = _fresh_modules(code)
+    assert "cac_jax.data.registry" in loaded
+    assert not sorted(m for m in loaded if _is_above_data(m))
+
+
+def test_rollout_workers_and_the_generator_cli_do_not_import_jax():
+    """Rollout worker processes ('spawn') import the rollout module and re-import the main module
+    (the generator's command line): neither may load JAX, so that workers start fast."""
+    loaded = _fresh_modules("import cac_jax.generation.rollout, experiments.make_dataset")
+    assert "cac_jax.generation.rollout" in loaded
+    assert not sorted(m for m in loaded if m == "jax" or m.startswith("jax."))
