@@ -332,8 +332,8 @@ def load_run(run_dir: str, seed_index: int = 0, env_name: Optional[str] = None) 
     training) and restores the newest readable checkpoint.
     env_name: the environment of (c) when the dataset name does not say it (a file path)."""
     from cac_jax.data import load_dataset, split_by_episode
+    from cac_jax.data.names import ENV_OF_DATASET
     from cac_jax.data.paths import dataset_path
-    from cac_jax.data.registry import ENV_OF_DATASET
     from cac_jax.run import reload_run
 
     with open(os.path.join(run_dir, "config.json")) as f:

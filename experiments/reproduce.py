@@ -140,8 +140,8 @@ def specs_for(part: str, opts) -> list[RunSpec]:
 
 def dataset_problem(env: str) -> Optional[str]:
     """Why the project dataset `env` cannot be used, or None when it exists or can be generated."""
+    from cac_jax.data.names import ENV_OF_DATASET
     from cac_jax.data.paths import dataset_path
-    from cac_jax.data.registry import ENV_OF_DATASET
     if env not in ENV_OF_DATASET:
         return None  # a file path or Minari id: experiments.train reports a bad one
     if dataset_path(env).exists():

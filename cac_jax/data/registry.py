@@ -21,7 +21,7 @@ from typing import Callable, Optional
 from cac_jax.data.hdf5_d4rl import load_d4rl_hdf5
 from cac_jax.data.identity import check_project_file
 from cac_jax.data.minari import load_minari, resolve_minari
-from cac_jax.data.names import DATASET_NAMES, ENV_OF_DATASET, ENVS, KINDS, env_of  # noqa: F401 (also importable from here)
+from cac_jax.data.names import DATASET_NAMES, ENV_OF_DATASET, env_of
 from cac_jax.data.paths import dataset_path
 from cac_jax.data.validate import ACTION_TOL
 from cac_jax.types import Dataset
