@@ -27,6 +27,7 @@ from cac_jax.generation.rollout import MAX_EPISODE_STEPS
 from cac_jax.types import Transition
 
 
+@dataclasses.dataclass(frozen=True)
 class BehaviorConfig:
     """env: hopper / halfcheetah / walker2d. num_envs: parallel MJX envs. env_steps: transitions
     collected in total (all envs). start_steps: initial transitions with uniform random actions.
