@@ -59,9 +59,12 @@ case $stage in
     # as ReBRAC uses with LayerNorm critics, with and without randomised priors (2 seeds: a scan for
     # the final 4-seed runs); then IQL at the final length on the same machine and data
     data hopper-medium
-    sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
-      --axis target_pessimism=1,3 --axis bc_weight=0.01,0.03,0.1 --axis prior_scale=0,10 \
-      --tag hopper-medium-csac-lcb-bc-prior-100k
+    # three short programs, most important first, so a call cut short keeps what finished
+    for tp in 3 1; do
+      sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
+        --set target_pessimism=$tp --axis bc_weight=0.03,0.1 --axis prior_scale=0,10 \
+        --tag hopper-medium-csac-lcb-tp$tp-bc-prior-100k
+    done
     sweep --env hopper-medium --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-iql-300k
     ;;
   final-hopper-lcb)
