@@ -25,8 +25,9 @@ import jax
 
 from cac_jax import sharding
 from cac_jax.agents import make_agent
+from cac_jax.benchmarks import ACT_DIM, OBS_DIM, synthetic_data, train_config
+from cac_jax.timing import device_info
 from cac_jax.train import make_train
-from experiments.bench import ACT_DIM, OBS_DIM, device_info, synthetic_data, train_config
 
 
 def read_trace(path: str) -> list:

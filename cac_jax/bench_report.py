@@ -1,0 +1,151 @@
+"""The speed benchmark's results as a report: the GPU targets checked against what was measured
+(PASS / MISS / n/a), Markdown tables of every measurement, and several result JSONs (a run split
+to fit a time limit) merged into one. Results are the dicts `experiments.bench` writes."""
+from __future__ import annotations
+
+import json
+
+# GPU targets. Each: (label, how to read the value from results, comparison, threshold).
+TARGETS = [
+    ("csac updates/s, 1 seed", ("train", "csac", 1, "updates_per_s_total"), ">=", 8_000),
+    ("csac updates/s, 32 seeds total", ("train", "csac", 32, "updates_per_s_total"), ">=", 60_000),
+    ("cql updates/s, 1 seed", ("train", "cql", 1, "updates_per_s_total"), ">=", 3_000),
+    ("compile of the 100k-step program (s)", ("compile", "*", "total_s"), "<", 60),
+    ("1,000-episode MJX hopper eval (s, warm)", ("eval", "1000", "warm_s"), "<", 30),
+]
+
+
+def _lookup(results, path):
+    section, *rest = path
+    node = results.get(section, {})
+    if section == "train":
+        algo, runs, field = rest
+        names = [n for n in node if n == algo or n.startswith(algo + "-")]  # "cql" -> cql-tuned first
+        names.sort(key=lambda n: (n != algo, n != algo + "-tuned", n))
+        for name in names:
+            value = node[name].get(str(runs), {}).get(field)
+            if value is not None:
+                return name, value
+        return None, None
+    if section == "compile":
+        _, field = rest
+        worst = [(v[field], n) for n, v in node.items() if isinstance(v, dict) and field in v]
+        if not worst:
+            return None, None
+        value, name = max(worst)
+        return f"slowest: {name}", value
+    key, field = rest
+    entry = node.get(key)
+    if not isinstance(entry, dict) or entry.get("max_steps") != 1000:  # the target is for full episodes
+        return None, None
+    return None, entry.get(field)
+
+
+def check_targets(results) -> list:
+    rows = []
+    for label, path, op, threshold in TARGETS:
+        name, value = _lookup(results, path)
+        if value is None:
+            status = "n/a"
+        else:
+            ok = value >= threshold if op == ">=" else value < threshold
+            status = "PASS" if ok else "MISS"
+        rows.append({"target": label, "threshold": f"{op} {threshold:,}", "value": value, "status": status,
+                     "which": name})
+    return rows
+
+
+def _fmt(value, digits=0):
+    if value is None:
+        return "-"
+    return f"{value:,.{digits}f}"
+
+
+def tables(results) -> str:
+    """Markdown tables of everything measured."""
+    seeds = results["settings"]["seeds"]
+    lines = []
+    info = results["device"]
+    lines.append(f"# cac_jax benchmark: {info['platform'].upper()} ({info['device_kind']}), {results['date'][:10]}")
+    lines.append("")
+    lines.append(f"Device: **{info['device_kind']}** ({info['platform']}, {info['num_devices']} device(s)); "
+                 f"jax {info['jax']}; {results['date']}; mode: {results['settings']['mode']}; "
+                 f"dataset {results['settings']['rows']:,} rows (10% calibration); "
+                 f"up to {results['settings']['steps']:,} updates per timed call (fewer for slow algorithms under "
+                 f"--max-call-s; see the JSON); median of {results['settings']['repeats']} "
+                 f"(1 for calls over --max-call-s).")
+    if info["platform"] == "cpu":
+        lines.append("")
+        lines.append("CPU run: indicative only (shared cores); the targets are GPU targets.")
+    lines.append("")
+    header = ["algorithm"] + [f"{r} seed{'s' if r > 1 else ''} (total / per seed)" for r in seeds] + [
+        "compile 100k (s)", "python loop (upd/s)", "scan / loop"]
+    lines.append("| " + " | ".join(header) + " |")
+    lines.append("|" + "---|" * len(header))
+    for name, per_runs in results.get("train", {}).items():
+        cells = [name]
+        for r in seeds:
+            m = per_runs.get(str(r), {})
+            if "error" in m:
+                cells.append("error")
+            elif "skipped" in m:
+                cells.append("skipped")
+            else:
+                cells.append(f"{_fmt(m.get('updates_per_s_total'))} / {_fmt(m.get('updates_per_s_per_seed'))}")
+        comp = results.get("compile", {}).get(name, {})
+        loop = results.get("python_loop", {}).get(name, {})
+        cells += [_fmt(comp.get("total_s"), 1), _fmt(loop.get("updates_per_s")), _fmt(loop.get("scan_over_loop"), 1)]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append("| measurement | first call (s) | warm (s) | env steps/s |")
+    lines.append("|---|---|---|---|")
+    for key, m in results.get("eval", {}).items():
+        if isinstance(m, dict) and "warm_s" in m:
+            lines.append(f"| MJX hopper eval, {m['num_episodes']:,} episodes x {m['max_steps']} steps | "
+                         f"{_fmt(m['first_call_s'], 1)} | {_fmt(m['warm_s'], 2)} | {_fmt(m['env_steps_per_s'])} |")
+        elif isinstance(m, dict):
+            lines.append(f"| MJX hopper eval, {key} episodes | {m.get('skipped') or m.get('error')} | | |")
+    env = results.get("env_steps")
+    if isinstance(env, dict) and "env_steps_per_s" in env:
+        lines.append(f"| MJX hopper env steps ({env['num_envs']:,} envs x {env['num_steps']} steps, random "
+                     f"actions, auto-reset) | {_fmt(env['compile_s'], 1)} (compile) | {_fmt(env['median_s'], 2)} | "
+                     f"{_fmt(env['env_steps_per_s'])} |")
+    elif isinstance(env, dict):
+        lines.append(f"| MJX hopper env steps | {env.get('skipped') or env.get('error')} | | |")
+    lines.append("")
+    lines.append("| GPU target | threshold | measured | status |")
+    lines.append("|---|---|---|---|")
+    for row in results.get("targets", []):
+        which = f" ({row['which']})" if row["which"] else ""
+        lines.append(f"| {row['target']}{which} | {row['threshold']} | {_fmt(row['value'], 1)} | {row['status']} |")
+    for note in results.get("notes", []):
+        lines.append(f"\nNote: {note}")
+    return "\n".join(lines) + "\n"
+
+
+def merge_results(paths) -> dict:
+    """One result dict from several bench JSONs (runs split to fit a time limit): per-algorithm
+    sections are united (a later file wins for the same entry), seeds and notes are united, and
+    the targets are recomputed. Files from different device kinds get a note saying so."""
+    runs = []
+    for path in paths:
+        with open(path) as f:
+            runs.append(json.load(f))
+    merged = json.loads(json.dumps(runs[0]))
+    merged["merged_from"] = list(paths)
+    for other in runs[1:]:
+        for section in ("train", "compile", "python_loop", "eval"):
+            for name, value in other.get(section, {}).items():
+                if section == "train":
+                    merged[section].setdefault(name, {}).update(value)
+                else:
+                    merged[section][name] = value
+        if other.get("env_steps"):
+            merged["env_steps"] = other["env_steps"]
+        merged["settings"]["seeds"] = sorted(set(merged["settings"]["seeds"]) | set(other["settings"]["seeds"]))
+        merged["notes"] += [n for n in other.get("notes", []) if n not in merged["notes"]]
+        if other["device"]["device_kind"] != merged["device"]["device_kind"]:
+            merged["notes"].append(f"merged runs from different devices: {merged['device']['device_kind']} and "
+                                   f"{other['device']['device_kind']}")
+    merged["targets"] = check_targets(merged)
+    return merged
