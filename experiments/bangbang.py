@@ -36,105 +36,15 @@ import numpy as np
 from cac_jax import normalization
 from cac_jax.agents import bangbang as bb
 from cac_jax.bangbang import double_integrator as di
-from cac_jax.bangbang import metrics as bm
+from cac_jax.bangbang.evaluation import (DI_EXTRA, METRIC_KEYS, di_controller, di_episode_metrics, di_rollouts,
+                                         gym_act_fn, trace_metrics)
+from cac_jax.bangbang.plots import plot_action_traces, plot_di_traces, plot_switch_counts
+from cac_jax.bangbang.tables import findings, markdown_table, per_seed, summarize_rows
+from cac_jax.bangbang.variants import VARIANTS, decision_params, to_device, train_variants, uses_memory
 from cac_jax.data import split_by_episode
-from cac_jax.train import TrainConfig, make_train, validate_data
-from cac_jax.types import Dataset, OfflineData
-
-# (agent preset, decision rule) pairs evaluated for every task
-VARIANTS = (("dqn-bangbang", "greedy"), ("dqn-bangbang", "posthoc-lower"),
-            ("dqn-bangbang", "posthoc-hysteresis"), ("csac-bangbang", "greedy"),
-            ("csac-bangbang", "lower"), ("csac-bangbang", "hysteresis"))
-METRIC_KEYS = ("return", "length", "switches", "switch_rate", "chattering_index", "mean_dwell_time",
-               "total_variation", "dimension_switches")
-
-
-# --- training -----------------------------------------------------------------------------------
-
-
-def to_device(data: OfflineData) -> OfflineData:
-    return jax.tree.map(jnp.asarray, data)
-
-
-def train_seeds(tools: bb.BangBangTools, train_cfg: TrainConfig, data: OfflineData, seeds: int,
-                seed0: int = 0):
-    """All seeds in one compiled program. Returns (agent state [S, ...], metrics [S, blocks], seconds)."""
-    validate_data(tools.agent, train_cfg, data)
-    train = jax.jit(jax.vmap(make_train(tools.agent, train_cfg), in_axes=(0, None)))
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(seed0, seed0 + seeds))
-    start = time.perf_counter()
-    run_state, metrics = jax.block_until_ready(train(keys, data))
-    return run_state.agent, jax.device_get(metrics), time.perf_counter() - start
-
-
-def decision_params(tools: bb.BangBangTools, state, rule: str) -> bb.PolicyParams:
-    """Stacked [S, ...] policy params for a decision rule (greedy: zero thresholds; posthoc: the
-    thresholds recomputed from the state's last calibration even when the agent did not use them)."""
-    params = jax.vmap(tools.agent.policy_params)(state)
-    if rule == "greedy":
-        return params._replace(thresholds=jnp.zeros_like(params.thresholds))
-    if rule.startswith("posthoc"):
-        cfg, membership = tools.parts.cfg, jnp.asarray(tools.parts.membership)
-        per_corner = jax.vmap(lambda g, m: bb.corner_thresholds(g, membership, m, cfg.sparse_groups))(
-            state.group_thresholds, state.q_marginal)
-        return params._replace(thresholds=per_corner)
-    return params
-
-
-def uses_memory(rule: str) -> bool:
-    return rule.endswith("hysteresis")
-
-
-def train_variants(task_cfgs: dict, obs_dim: int, act_dim: int, train_cfg: TrainConfig,
-                   data: OfflineData, seeds: int):
-    """Train each preset once; return {preset: (tools, state, metrics, seconds)}."""
-    out = {}
-    for preset, cfg in task_cfgs.items():
-        tools = bb.make_tools(cfg, obs_dim, act_dim, preset)
-        state, metrics, seconds = train_seeds(tools, train_cfg, data, seeds)
-        print(f"  trained {preset}: {seeds} seeds x {train_cfg.steps} updates in {seconds:.1f} s "
-              f"(incl. compile); final td_loss {np.mean(metrics['td_loss'][:, -1]):.4g}, "
-              f"thresholds {np.round(np.asarray(state.group_thresholds).mean(0), 4)}")
-        out[preset] = (tools, state, metrics, seconds)
-    return out
-
+from cac_jax.train import TrainConfig
 
 # --- double integrator ------------------------------------------------------------------------
-
-
-def di_controller(tools: bb.BangBangTools, params, rule: str):
-    first = lambda obs: tools.agent.policy(params, obs)
-    if uses_memory(rule):
-        return di.with_memory(first, lambda obs, prev: tools.policy_with_memory(params, obs, prev)), di.memory_carry0()
-    return di.memoryless(first), None
-
-
-def di_rollouts(env, controller_fn, x0s, key):
-    """controller_fn() -> (controller, carry0); rollouts from x0s [N, 2] -> Rollout [N, ...]."""
-    controller, carry0 = controller_fn()
-    return jax.vmap(lambda x0: di.rollout(env, controller, carry0, x0, key))(x0s)
-
-
-def di_episode_metrics(env, rolls: di.Rollout, x0s, ref_len, near_radius: float):
-    """Per-episode metrics dict of [..., N] arrays (vmapped over any leading axes)."""
-    dt = env.config.dt
-    near = jnp.linalg.norm(rolls.states, axis=-1) < near_radius
-    lead = rolls.rewards.shape[:-1]
-    flat = lambda x: x.reshape((-1,) + x.shape[len(lead):])
-    m = bm.summarize_batch(flat(rolls.actions), flat(rolls.rewards), flat(rolls.valid), 20, flat(near))
-    m = {k: v.reshape(lead) for k, v in m.items()}
-    length = rolls.length.astype(jnp.float32)
-    m["switch_rate"] = m["switches"] / jnp.maximum(length - 1, 1)
-    m["success"] = rolls.terminal.astype(jnp.float32)
-    m["time_to_target"] = jnp.where(rolls.terminal, length * dt, jnp.nan)
-    m["final_error"] = jnp.linalg.norm(rolls.final_x, axis=-1)
-    m["excess_time_vs_reference"] = (length - ref_len) * dt
-    m["excess_time_vs_optimal"] = length * dt - jax.vmap(di.minimum_time)(x0s)
-    return jax.device_get(m)
-
-
-DI_EXTRA = ("success", "time_to_target", "final_error", "excess_time_vs_reference",
-            "excess_time_vs_optimal", "near_target_switch_rate")
 
 
 def run_double_integrator(args, out_dir: Path):
@@ -205,29 +115,6 @@ def run_double_integrator(args, out_dir: Path):
 
 
 # --- Gymnasium tasks (CartPole, corner-restricted MuJoCo) ---------------------------------------
-
-
-def gym_act_fn(tools: bb.BangBangTools, params, rule: str, stats: normalization.ObsStats):
-    """act(obs [S, N, O], prev [S, N, d], first) for gym_trace_rollout; params stacked [S, ...]."""
-    mean, std = jnp.asarray(stats.mean), jnp.asarray(stats.std)
-    memoryless = jax.jit(jax.vmap(lambda p, o: tools.agent.policy(p, (o - mean) / std)))
-    memory = jax.jit(jax.vmap(lambda p, o, a: tools.policy_with_memory(p, (o - mean) / std, a)))
-
-    def act(obs, prev, first):
-        if first or not uses_memory(rule):
-            return np.asarray(memoryless(params, obs))
-        return np.asarray(memory(params, obs, prev))
-
-    return act
-
-
-def trace_metrics(traces, last_n: int = 20):
-    s, n, t, d = traces.actions.shape
-    m = bm.summarize_batch(traces.actions.reshape(s * n, t, d), traces.rewards.reshape(s * n, t),
-                           traces.valid.reshape(s * n, t), last_n)
-    m = {k: np.asarray(v).reshape(s, n) for k, v in m.items()}
-    m["switch_rate"] = m["switches"] / np.maximum(m["length"] - 1, 1)
-    return m
 
 
 def run_cartpole(args, out_dir: Path):
@@ -373,109 +260,6 @@ def write_training_curves(path: Path, trained):
     write_rows(path, rows)
 
 
-def _plt():
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    return plt
-
-
-def label(key):
-    agent, rule = key
-    return agent if rule == "-" else f"{agent} / {rule}"
-
-
-def _fmt_x(x):
-    return "(" + ", ".join(f"{float(v):.2f}" for v in np.asarray(x)) + ")"
-
-
-def plot_di_traces(path: Path, traces, starts, env_cfg):
-    """Two figures: u(t) per policy (rows) and start state (columns); phase portraits per start."""
-    plt = _plt()
-    keys = list(traces)
-    fig, axes = plt.subplots(len(keys), len(starts), figsize=(4.2 * len(starts), 0.9 * len(keys) + 1),
-                             sharex="col", squeeze=False)
-    for j in range(len(starts)):
-        for i, key in enumerate(keys):
-            r, ax = traces[key], axes[i, j]
-            n = int(r.length[j])
-            ax.step(np.arange(n) * env_cfg.dt, np.asarray(r.actions[j, :n, 0]), where="post", lw=0.8)
-            ax.set_ylim(-1.4, 1.4); ax.set_yticks([-1, 1])
-            if j == 0:
-                ax.set_ylabel(label(key), rotation=0, ha="right", fontsize=7)
-        axes[0, j].set_title(f"u(t), x0 = {_fmt_x(starts[j])}", fontsize=9)
-        axes[-1, j].set_xlabel("t [s]")
-    fig.tight_layout(); fig.savefig(path, dpi=110); plt.close(fig)
-
-    fig, axes = plt.subplots(1, len(starts), figsize=(4.5 * len(starts), 4.2), squeeze=False)
-    grid = np.linspace(-1.5, 1.5, 200)
-    for j in range(len(starts)):
-        ax = axes[0, j]
-        for key in keys:
-            r = traces[key]
-            n = int(r.length[j])
-            xs = np.concatenate([np.asarray(r.states[j, :n]), np.asarray(r.final_x[j])[None]])
-            ax.plot(xs[:, 0], xs[:, 1], lw=1, label=label(key))
-        ax.plot(-0.5 * grid * np.abs(grid), grid, "k--", lw=0.8, label="switching curve")
-        ax.set_xlim(-1.2, 1.2); ax.set_ylim(-1.5, 1.5)
-        ax.set_title(f"x0 = {_fmt_x(starts[j])}", fontsize=9)
-        ax.set_xlabel("position"); ax.set_ylabel("velocity")
-    axes[0, -1].legend(fontsize=6, loc="upper right")
-    fig.tight_layout(); fig.savefig(str(path).replace("_traces", "_phase"), dpi=110); plt.close(fig)
-
-
-def plot_action_traces(path: Path, examples, title, window=120):
-    plt = _plt()
-    fig, axes = plt.subplots(len(examples), 1, figsize=(11, 1.1 * len(examples) + 1), sharex=True)
-    for ax, (key, (actions, valid)) in zip(np.atleast_1d(axes), examples.items()):
-        n = min(int(valid.sum()), window)
-        ax.step(np.arange(n), actions[:n], where="post", lw=0.8)
-        ax.set_ylim(-1.4, 1.4); ax.set_yticks([-1, 1])
-        ax.set_ylabel(label(key), rotation=0, ha="right", fontsize=7)
-    np.atleast_1d(axes)[0].set_title(f"{title}: first {window} actions of episode 0, seed 0")
-    fig.tight_layout(); fig.savefig(path, dpi=110); plt.close(fig)
-
-
-def plot_switch_counts(path: Path, rows, title):
-    plt = _plt()
-    keys = list(dict.fromkeys((r["agent"], r["rule"]) for r in rows))
-    means = [np.mean([r["switches"] for r in rows if (r["agent"], r["rule"]) == k]) for k in keys]
-    stds = [np.std([r["switches"] for r in rows if (r["agent"], r["rule"]) == k]) for k in keys]
-    rets = [np.mean([r["return"] for r in rows if (r["agent"], r["rule"]) == k]) for k in keys]
-    fig, axes = plt.subplots(1, 2, figsize=(12, 0.4 * len(keys) + 1.5))
-    y = np.arange(len(keys))
-    axes[0].barh(y, means, xerr=stds); axes[0].set_yticks(y, [label(k) for k in keys], fontsize=7)
-    axes[0].set_xlabel("switches per episode (mean over episodes; bar = seeds' std)")
-    axes[1].barh(y, rets); axes[1].set_yticks(y, []); axes[1].set_xlabel("return")
-    fig.suptitle(title); fig.tight_layout(); fig.savefig(path, dpi=110); plt.close(fig)
-
-
-def summarize_rows(rows, keys):
-    """[(agent, rule, {metric: (mean, std over seeds, n_seeds)})] in first-seen order."""
-    groups = list(dict.fromkeys((r["agent"], r["rule"]) for r in rows))
-    out = []
-    for g in groups:
-        sel = [r for r in rows if (r["agent"], r["rule"]) == g]
-        stats = {}
-        for k in keys:
-            vals = np.array([r.get(k, np.nan) for r in sel], float)
-            stats[k] = (np.nanmean(vals) if np.any(np.isfinite(vals)) else np.nan,
-                        np.nanstd(vals) if np.any(np.isfinite(vals)) else np.nan, len(sel))
-        out.append((g[0], g[1], stats))
-    return out
-
-
-def markdown_table(rows, keys, fmt="{:.3g}"):
-    lines = ["| agent | rule | " + " | ".join(keys) + " |", "|---|---|" + "---|" * len(keys)]
-    for agent, rule, stats in summarize_rows(rows, keys):
-        cells = []
-        for k in keys:
-            mean, std, n = stats[k]
-            cells.append(fmt.format(mean) + (f" ± {fmt.format(std)}" if n > 1 else ""))
-        lines.append(f"| {agent} | {rule} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
 TASK_KEYS = {
     "double_integrator": ("return", "success", "time_to_target", "excess_time_vs_reference",
                           "final_error", "switches", "chattering_index", "near_target_switch_rate",
@@ -508,38 +292,6 @@ def save_summary(out_dir: Path, res: dict, args, wall: float):
                      if jax.default_backend() == "cpu" else jax.devices()[0].device_kind)
     res["jax"] = jax.__version__
     (out_dir / f"{res['task']}_summary.json").write_text(json.dumps(res, indent=1, default=float))
-
-
-def _mean(rows, agent, rule, key):
-    vals = [r[key] for r in rows if r["agent"] == agent and r["rule"] == rule]
-    return float(np.mean(vals)) if vals else float("nan")
-
-
-def findings(rows, task):
-    """Automatic comparisons (so a rerun keeps the text true): switches and return of each rule
-    against the agent without the conformal bound (dqn-bangbang / greedy)."""
-    base_sw, base_ret = _mean(rows, "dqn-bangbang", "greedy", "switches"), _mean(rows, "dqn-bangbang", "greedy", "return")
-    out = []
-    for agent, rule in VARIANTS[1:]:
-        sw, ret = _mean(rows, agent, rule, "switches"), _mean(rows, agent, rule, "return")
-        extra = ""
-        if task == "double_integrator":
-            extra = (f", success {_mean(rows, agent, rule, 'success'):.2f} vs "
-                     f"{_mean(rows, 'dqn-bangbang', 'greedy', 'success'):.2f}")
-        out.append(f"- {agent} / {rule}: {sw:.3g} switches per episode vs {base_sw:.3g} "
-                   f"({100 * (sw - base_sw) / max(base_sw, 1e-9):+.0f}%), return {ret:.3g} vs {base_ret:.3g}{extra}.")
-    return out
-
-
-def per_seed(rows, task):
-    key = "success" if task == "double_integrator" else "return"
-    out = []
-    for agent, rule in VARIANTS:
-        sel = sorted((r for r in rows if r["agent"] == agent and r["rule"] == rule), key=lambda r: r["seed"])
-        if sel:
-            out.append(f"- {agent} / {rule}: {key} [" + ", ".join(f"{r[key]:.3g}" for r in sel)
-                       + "], switches [" + ", ".join(f"{r['switches']:.3g}" for r in sel) + "]")
-    return out
 
 
 def write_markdown(path: Path, out_dir: Path, smoke: bool = False):

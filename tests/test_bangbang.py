@@ -279,3 +279,42 @@ def test_config_validation_names_the_field():
         bb.BangBangConfig(a_max=2.0).validate()
     assert bb.PRESETS["csac-bangbang"].conformal and not bb.PRESETS["dqn-bangbang"].conformal
     assert bb.make(bb.PRESETS["dqn-bangbang"], 2, 1).name == "dqn-bangbang"
+
+
+def _rows():
+    """Two seeds of the agent without the bound and of the conformal lower rule, hand-made."""
+    from cac_jax.bangbang.variants import VARIANTS
+    rows = []
+    for (agent, rule), switches, ret in ((VARIANTS[0], (4.0, 6.0), (10.0, 12.0)),
+                                         (VARIANTS[4], (1.0, 2.0), (9.0, 11.0))):
+        for seed in range(2):
+            rows.append({"task": "cartpole", "agent": agent, "rule": rule, "seed": seed,
+                         "switches": switches[seed], "return": ret[seed]})
+    return rows
+
+
+def test_result_tables_from_hand_made_rows():
+    from cac_jax.bangbang import tables
+    summary = tables.summarize_rows(_rows(), ("switches",))
+    assert [(a, r) for a, r, _ in summary] == [("dqn-bangbang", "greedy"), ("csac-bangbang", "lower")]
+    assert summary[0][2]["switches"] == (5.0, 1.0, 2)
+    assert tables.markdown_table(_rows(), ("switches",)).splitlines()[-1] == "| csac-bangbang | lower | 1.5 ± 0.5 |"
+    lower = [line for line in tables.findings(_rows(), "cartpole") if "/ lower" in line]
+    assert lower == ["- csac-bangbang / lower: 1.5 switches per episode vs 5 (-70%), return 10 vs 11."]
+    assert tables.per_seed(_rows(), "cartpole")[1] == "- csac-bangbang / lower: return [9, 11], switches [1, 2]"
+    assert tables.label(("reference", "-")) == "reference"
+    assert tables.label(("csac-bangbang", "lower")) == "csac-bangbang / lower"
+
+
+def test_gym_trace_metrics_per_seed_and_episode():
+    from cac_jax.bangbang.corners import Traces
+    from cac_jax.bangbang.evaluation import trace_metrics
+    from cac_jax.bangbang.variants import uses_memory
+    actions = np.array([1.0, -1.0, -1.0, 1.0], np.float32).reshape(1, 1, 4, 1)
+    traces = Traces(actions=np.repeat(actions, 2, axis=0), rewards=np.ones((2, 1, 4), np.float32),
+                    valid=np.ones((2, 1, 4), bool), returns=np.full((2, 1), 4.0), lengths=np.full((2, 1), 4),
+                    observations=None)
+    m = trace_metrics(traces)
+    assert m["switches"].shape == (2, 1) and float(m["switches"][0, 0]) == 2.0
+    assert m["switch_rate"][1, 0] == pytest.approx(2.0 / 3.0)  # 2 switches over 3 steps t >= 1
+    assert uses_memory("posthoc-hysteresis") and not uses_memory("lower")
