@@ -36,7 +36,9 @@ from scipy import stats
 from scipy.spatial import cKDTree
 
 from cac_jax import conformal, groups as grp
-from experiments import coverage as cv
+from cac_jax.coverage.critics import critic_fns, heldout_scores
+from cac_jax.coverage.runs import RunArtifacts, load_run, tiny_run
+from experiments import report
 
 
 def knn_distance(train_features, queries, k: int = 1):
@@ -69,7 +71,7 @@ def _standardise(x, mean, std):
     return (np.asarray(x, np.float64) - mean) / std
 
 
-def ood_study(run: "cv.RunArtifacts", scales=(0.25, 0.5, 1.0, 2.0, 4.0), per_scale: int = 2000, k_reject: int = 5,
+def ood_study(run: RunArtifacts, scales=(0.25, 0.5, 1.0, 2.0, 4.0), per_scale: int = 2000, k_reject: int = 5,
               min_distance=None, k_local: int = 100, alpha=None, seed: int = 0, num_clusters: int = 8):
     """The study on a frozen agent. Returns (samples: dict of [M] arrays for the kept OOD points and
     the in-distribution reference points, summary dict)."""
@@ -87,7 +89,7 @@ def ood_study(run: "cv.RunArtifacts", scales=(0.25, 0.5, 1.0, 2.0, 4.0), per_sca
     cal_rows, ref_rows = np.sort(perm[: len(perm) // 2]), np.sort(perm[len(perm) // 2:])
     cal = jax.tree.map(lambda x: np.asarray(x)[cal_rows], calib)
     ref_obs = np.asarray(calib.observations)[ref_rows]
-    cal_scores = cv.heldout_scores(run.agent, run.state, cal)
+    cal_scores = heldout_scores(run.agent, run.state, cal)
 
     policy = jax.jit(lambda p, o: run.agent.policy(p, o))
     params = run.agent.policy_params(run.state)
@@ -128,8 +130,8 @@ def ood_study(run: "cv.RunArtifacts", scales=(0.25, 0.5, 1.0, 2.0, 4.0), per_sca
 
     g_ood, g_ref = group_w(ood_obs, ood_act), group_w(ref_obs, ref_act)
     l_ood, l_ref = local_w(ood_obs, ood_act), local_w(ref_obs, ref_act)
-    q_ood = np.asarray(jax.jit(cv.critic_fns(run.agent)[0])(run.state, jnp.asarray(ood_obs), jnp.asarray(ood_act)))
-    q_ref = np.asarray(jax.jit(cv.critic_fns(run.agent)[0])(run.state, jnp.asarray(ref_obs), jnp.asarray(ref_act)))
+    q_ood = np.asarray(jax.jit(critic_fns(run.agent)[0])(run.state, jnp.asarray(ood_obs), jnp.asarray(ood_act)))
+    q_ref = np.asarray(jax.jit(critic_fns(run.agent)[0])(run.state, jnp.asarray(ref_obs), jnp.asarray(ref_act)))
     samples = dict(distance=ood_dist, scale=ood_scale, ratio_marginal=np.ones_like(ood_dist),
                    ratio_group=g_ood / np.mean(g_ref), ratio_knn=l_ood / np.mean(l_ref), q=q_ood,
                    width_group=g_ood, width_knn=l_ood)
@@ -212,7 +214,7 @@ def build_parser():
 def main(argv=None):
     args = build_parser().parse_args(argv)
     t0 = time.time()
-    run = cv.tiny_run(args.tiny_steps, args.seed) if args.tiny else cv.load_run(args.run_dir, args.seed_index)
+    run = tiny_run(args.tiny_steps, args.seed) if args.tiny else load_run(args.run_dir, args.seed_index)
     tag = "tiny" if args.tiny else os.path.basename(os.path.normpath(args.run_dir))
     outdir = os.path.join(args.out, tag)
     os.makedirs(outdir, exist_ok=True)
@@ -221,11 +223,11 @@ def main(argv=None):
                                  args.alpha, args.seed)
     bins = distance_bins(samples)
     if samples["distance"].size:
-        cv.write_csv(os.path.join(outdir, "ood_samples.csv"),
+        report.write_rows_csv(os.path.join(outdir, "ood_samples.csv"),
                      [{k: float(v[i]) for k, v in samples.items()} for i in range(samples["distance"].size)])
     if bins:
-        cv.write_csv(os.path.join(outdir, "ood_bins.csv"), bins)
-    cv.write_csv(os.path.join(outdir, "ood_summary.csv"), [summary])
+        report.write_rows_csv(os.path.join(outdir, "ood_bins.csv"), bins)
+    report.write_rows_csv(os.path.join(outdir, "ood_summary.csv"), [summary])
     plot_ratio(samples, bins, os.path.join(outdir, "ood_ratio.png"), f"OOD uncertainty ratio ({tag})")
     s = summary
     text = (f"## OOD uncertainty ratio: {tag}\n\nCommand: `python -m experiments.ood {' '.join(argv if argv is not None else sys.argv[1:])}` "
@@ -241,11 +243,11 @@ def main(argv=None):
             f"| Spearman(distance, group ratio) | {s['spearman_group']:.3f} (p = {s['spearman_group_p']:.2g}) |\n"
             f"| Spearman(distance, kNN ratio) | {s['spearman_knn']:.3f} (p = {s['spearman_knn_p']:.2g}) |\n"
             f"| mean Q1 at OOD / in-distribution states | {s['q_ood_mean']:.3f} / {s['q_ref_mean']:.3f} |\n\n"
-            + (cv.md_table(bins, BIN_COLS) if bins else "(no OOD sample kept)\n")
+            + (report.md_table(bins, BIN_COLS) if bins else "(no OOD sample kept)\n")
             + f"\nFiles: `{outdir}/`. Time {time.time() - t0:.1f} s.\n")
     with open(os.path.join(outdir, "ood.md"), "w") as f:
         f.write(text)
-    cv._update_md(args.md, f"ood:{tag}", text, title="OOD uncertainty ratio (paper section 5.4)")
+    report.update_md_section(args.md, "coverage", f"ood:{tag}", text, "OOD uncertainty ratio (paper section 5.4)")
     print(text)
     return 0
 

@@ -331,6 +331,34 @@ def plot_heatmap(values: np.ndarray, row_labels, col_labels, title: str, path: s
     save_figure(plt, fig, path)
 
 
+# --- coverage and OOD result tables ------------------------------------------------------------
+
+
+def write_rows_csv(path, rows, skip=("coverage",)):
+    """CSV of result rows (dicts), leaving out the `skip` columns that hold arrays (per-split coverages)."""
+    keys = [k for k in rows[0] if k not in skip or not isinstance(rows[0][k], np.ndarray)]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: row[k] for k in keys})
+
+
+def md_cell(x, digits=4) -> str:
+    """A table cell: booleans as yes / NO (a failed check stands out), tiny floats in g-format."""
+    if isinstance(x, (bool, np.bool_)):
+        return "yes" if x else "NO"
+    if isinstance(x, (float, np.floating)):
+        return f"{x:.{digits}g}" if abs(x) < 1e-3 and x != 0 else f"{x:.{digits}f}"
+    return str(x)
+
+
+def md_table(rows, cols) -> str:
+    """A Markdown table of result rows; cols: ((header, row key), ...)."""
+    head = "| " + " | ".join(c for c, _ in cols) + " |\n|" + "---|" * len(cols) + "\n"
+    return head + "".join("| " + " | ".join(md_cell(r[k]) for _, k in cols) + " |\n" for r in rows)
+
+
 def update_md_section(path: str, kind: str, tag: str, text: str, title: str) -> None:
     """Replace the `<!-- kind:tag -->` ... `<!-- /kind:tag -->` section of a shared Markdown file
     with `text` (other sections are kept; a missing section is appended, a missing file starts

@@ -344,14 +344,15 @@ def theorem4_fraction(csac_run_dir: str, cql_run_dir: str, split: str = "calib",
                       batch: int = 65_536) -> dict:
     """Fraction of dataset (s, a) with L(s, a) = Q1_csac(s, a) - q_alpha >= Q1_cql(s, a) (Theorem 4).
 
-    Both runs are restored with experiments.coverage.load_run (same dataset; their splits must match).
+    Both runs are restored with cac_jax.coverage.runs.load_run (same dataset; their splits must match).
     Each critic sees observations normalized with its own run's statistics (cql-tuned normalizes states,
     csac does not); Q-values of a run trained on scaled rewards are divided by that scale so both are in
     return units. Q1 is used for both: it is the head csac calibrates. split: "calib" or "train" rows.
     Returns {"fraction", "points", "q_alpha", "mean_lower_bound", "mean_q_cql", "median_gap"}."""
     import jax
     from cac_jax.agents import sac
-    from experiments.coverage import critic_fns, load_run
+    from cac_jax.coverage.critics import critic_fns
+    from cac_jax.coverage.runs import load_run
 
     lo_run = load_run(csac_run_dir, seed_index)
     cql_run = load_run(cql_run_dir, seed_index)

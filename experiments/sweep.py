@@ -161,7 +161,7 @@ def lcb_policy_coverage(config, traced, states, policy_params, agent_policy, obs
     there (the policy's state-action distribution is not the data's), so no level is promised; what
     pessimism needs is L <= G_t, reported as `lower_below_return`."""
     from cac_jax.agents import csac_lcb
-    from experiments.coverage import discounted_returns, rollouts_gym, rollouts_mjx
+    from cac_jax.coverage.returns import discounted_returns, rollouts_gym, rollouts_mjx
 
     gamma = config.gamma
     fn = rollouts_mjx if backend == "mjx" else rollouts_gym

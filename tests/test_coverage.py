@@ -1,5 +1,5 @@
 """Statistical coverage tests (Theorems 1 and 2) on synthetic exchangeable scores, and the pieces of
-experiments/coverage.py and experiments/ood.py that do not need a trained agent."""
+cac_jax.coverage, experiments/coverage.py and experiments/ood.py that do not need a trained agent."""
 import math
 
 import jax
@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from cac_jax.coverage import returns, synthetic, theorems
 from experiments import coverage as cv
+from experiments import report
 
 ALPHA = 0.1
 
@@ -17,8 +19,8 @@ ALPHA = 0.1
 def theorem1_rows():
     """R = 2000 random splits of 200 exchangeable Exponential(1) scores into n = m = 100, for the
     conformal rank k and the wrong ranks k+1 (np.quantile 'higher') and k+5."""
-    scores, law = cv.synthetic_exchangeable(jax.random.PRNGKey(0), 200)
-    return cv.theorem1_experiment(jax.random.PRNGKey(1), scores, 100, 2000, ALPHA, law)
+    scores, law = synthetic.synthetic_exchangeable(jax.random.PRNGKey(0), 200)
+    return theorems.theorem1_experiment(jax.random.PRNGKey(1), scores, 100, 2000, ALPHA, law)
 
 
 def test_theorem1_conformal_quantile_passes(theorem1_rows):
@@ -49,20 +51,20 @@ def test_rank_offset_one_is_numpy_quantile_higher():
     """The 'wrong' rank k+1 is what np.quantile(s, k/n, method='higher') returns (docs/design.md section 2)."""
     s = np.asarray(jax.random.exponential(jax.random.PRNGKey(4), (100,)))
     k = math.ceil(101 * 0.9)
-    assert float(cv.shifted_quantile(jnp.asarray(s), ALPHA, 1)) == np.quantile(s, k / 100, method="higher")
-    assert float(cv.shifted_quantile(jnp.asarray(s), ALPHA, 0)) == np.sort(s)[k - 1]
+    assert float(theorems.shifted_quantile(jnp.asarray(s), ALPHA, 1)) == np.quantile(s, k / 100, method="higher")
+    assert float(theorems.shifted_quantile(jnp.asarray(s), ALPHA, 0)) == np.sort(s)[k - 1]
 
 
 def test_betabinomial_moments_golden():
-    mean, var = cv.betabinom_fraction_moments(50, 91, 10)
+    mean, var = theorems.betabinom_fraction_moments(50, 91, 10)
     law = stats.betabinom(50, 91, 10)
     assert mean == pytest.approx(law.mean() / 50) and var == pytest.approx(law.var() / 2500)
 
 
 def test_theorem2_mondrian_fixes_marginal_undercoverage():
-    scores, member = cv.synthetic_heteroscedastic(jax.random.PRNGKey(2), 1000)
-    res = cv.group_split_coverage(jax.random.PRNGKey(3), scores, member, 500, 1000, ALPHA, "mondrian")
-    rows = cv.theorem2_table(res, 500, ALPHA, "mondrian")
+    scores, member = synthetic.synthetic_heteroscedastic(jax.random.PRNGKey(2), 1000)
+    res = theorems.group_split_coverage(jax.random.PRNGKey(3), scores, member, 500, 1000, ALPHA, "mondrian")
+    rows = theorems.theorem2_table(res, 500, ALPHA, "mondrian")
     quiet, noisy = rows
     # marginal conformal: the noisy 20% group is badly under-covered (and the quiet one over-covered)
     assert noisy["marginal_coverage"] < 1 - ALPHA - 0.2 and noisy["marginal_undercovers"]
@@ -76,9 +78,9 @@ def test_theorem2_mondrian_fixes_marginal_undercoverage():
 
 
 def test_theorem2_pinball_overlapping_groups():
-    scores, member = cv.synthetic_overlapping(jax.random.PRNGKey(5), 1000)
-    res = cv.group_split_coverage(jax.random.PRNGKey(6), scores, member, 500, 100, ALPHA, "pinball", steps=500)
-    rows = cv.theorem2_table(res, 500, ALPHA, "pinball", num_groups_dim=4, p_group=np.asarray(member).mean(0))
+    scores, member = synthetic.synthetic_overlapping(jax.random.PRNGKey(5), 1000)
+    res = theorems.group_split_coverage(jax.random.PRNGKey(6), scores, member, 500, 100, ALPHA, "pinball", steps=500)
+    rows = theorems.theorem2_table(res, 500, ALPHA, "pinball", num_groups_dim=4, p_group=np.asarray(member).mean(0))
     for row in rows:
         assert row["within"], row
         assert row["eps"] == pytest.approx(4 / (501 * np.asarray(member).mean(0)[row["group"]]))
@@ -90,7 +92,7 @@ def test_theorem2_pinball_overlapping_groups():
 def test_discounted_returns_golden():
     rewards = np.array([[1.0, 2.0, 3.0, 4.0], [1.0, 1.0, 1.0, 1.0]])
     alive = np.array([[True, True, False, False], [True, True, True, True]])
-    g = cv.discounted_returns(rewards, alive, 0.5)
+    g = returns.discounted_returns(rewards, alive, 0.5)
     np.testing.assert_allclose(g[0], [1 + 0.5 * 2, 2, 0, 0])
     np.testing.assert_allclose(g[1], [1.875, 1.75, 1.5, 1.0])
 
@@ -120,3 +122,12 @@ def test_ood_knn_local_width_and_rejection():
     kept, dist = ood.knn_reject(ref, cand, min_distance=5.0, k=1)
     assert kept.tolist() == [False] * 10 + [True] * 10
     assert np.all(dist[:10] == 0.0)
+
+
+def test_result_table_and_csv_leave_out_the_split_coverages(tmp_path):
+    rows = [{"quantile": "k", "mean": 0.9012345, "tiny": 2e-5, "passed": False, "coverage": np.zeros(3)}]
+    cols = [("quantile", "quantile"), ("mean", "mean"), ("tiny", "tiny"), ("passed", "passed")]
+    assert report.md_table(rows, cols).splitlines()[-1] == "| k | 0.9012 | 2e-05 | NO |"
+    path = tmp_path / "rows.csv"
+    report.write_rows_csv(str(path), rows)
+    assert path.read_text().splitlines()[0] == "quantile,mean,tiny,passed"
