@@ -17,16 +17,17 @@ import os
 import shutil
 import sys
 
-from experiments import report, reproduce
+from cac_jax.launch import RunSpec, execute
+from experiments import report
 
 ALGOS = ("csac", "sac", "cql-untuned", "cql-tuned", "iql", "td3bc")
 SMALL_FILES = ("*.csv", "*.json", "*.png")
 
 
-def run_spec(env: str, algo: str, runs_root: str, steps: int) -> reproduce.RunSpec:
-    """One baseline run as the reproduction's RunSpec: resumable, evaluated three times."""
-    return reproduce.RunSpec("baselines", env, algo, steps, os.path.join(runs_root, f"{env}-{algo}"),
-                             eval_every=max(steps // 3, 1000))
+def run_spec(env: str, algo: str, runs_root: str, steps: int) -> RunSpec:
+    """One baseline run as a RunSpec: resumable, evaluated three times."""
+    return RunSpec("baselines", env, algo, steps, os.path.join(runs_root, f"{env}-{algo}"),
+                   eval_every=max(steps // 3, 1000))
 
 
 def copy_small_files(run_dir: str, dest: str) -> None:
@@ -75,7 +76,7 @@ def main(argv=None):
     if args.run:
         opts = argparse.Namespace(seeds=args.seeds, eval_episodes=args.eval_episodes, eval_backend=args.eval_backend,
                                   train_args=None, dry_run=False)
-        reproduce.execute(specs, opts)  # skips finished runs, resumes unfinished ones, never raises
+        execute(specs, opts)  # skips finished runs, resumes unfinished ones, never raises
     for spec in specs:
         if os.path.isdir(spec.run_dir):
             copy_small_files(spec.run_dir, os.path.join("results", "baselines", f"{args.env}-{spec.algo}"))

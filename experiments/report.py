@@ -24,6 +24,8 @@ from typing import Iterable, Mapping, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from cac_jax.launch import steps_label  # run directories and tables label steps alike
+
 NOT_RUN = "not run"
 INCOMPLETE = "incomplete"
 
@@ -193,14 +195,6 @@ def table1_rows(results: Mapping[tuple[str, str, int], ScoreSummary]) -> list[di
                      "paper_table1": fmt(PAPER_TABLE1.get((env, algo)), 2),
                      "corl_published": fmt(CORL_PUBLISHED.get((env, algo)), 1)})
     return rows
-
-
-def steps_label(steps: int) -> str:
-    if steps % 1_000_000 == 0:
-        return f"{steps // 1_000_000}M"
-    if steps % 1000 == 0:
-        return f"{steps // 1000}k"
-    return str(steps)
 
 
 def table1_markdown(results: Mapping[tuple[str, str, int], ScoreSummary]) -> str:

@@ -19,173 +19,19 @@ add no training of their own; Theorems 3/4 read the Table 1 csac and cql-tuned r
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
-import subprocess
 import sys
-from typing import NamedTuple, Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
+from cac_jax.coverage.theorem4 import theorem4_fraction
+from cac_jax.launch import execute
+from cac_jax.paper_runs import (ABLATION_ENV, FRESH_SEED, GRID_ACTOR_LR, GRID_ALPHA, GRID_ALPHA_Q, PARTS, TABLE1_ENVS,
+                                ablation_specs, grid_best_spec, grid_points, grid_specs, run_dir_of, specs_for,
+                                table1_specs)
 from experiments import report as rp
-
-PARTS = ("table1", "figure1", "stability", "ablations", "grid", "theorems", "report")
-TABLE1_ENVS = ("hopper-medium", "halfcheetah-medium")
-TABLE1_EXTRA_ENVS = ("walker2d-medium",)
-TABLE1_ALGOS = ("csac", "sac", "cql-untuned", "cql-tuned", "iql", "td3bc")
-TABLE1_STEPS = (100_000, 1_000_000)
-ABLATION_ENV = "hopper-medium"
-GRID_ALPHA = (0.05, 0.1, 0.2)
-GRID_ALPHA_Q = (1.0, 5.0, 10.0)
-GRID_ACTOR_LR = (1e-5, 3e-5, 1e-4)
-FRESH_SEED = 1000  # the best grid setting is re-run with seeds 1000.. (the grid used 0..)
-
-
-class RunSpec(NamedTuple):
-    part: str
-    env: str
-    algo: str
-    steps: int
-    run_dir: str
-    extra: tuple = ()           # further flags of experiments.train
-    variant: str = ""           # label in tables ("", "value_scaling=False", ...)
-    eval_every: Optional[int] = None  # updates between evaluations (default: 20 per run, at least 1000)
-
-    def argv(self, opts) -> list[str]:
-        eval_every = self.eval_every or max(1000, self.steps // 20)
-        cmd = [sys.executable, "-m", "experiments.train", "--env", self.env, "--algo", self.algo,
-               "--seeds", str(opts.seeds), "--steps", str(self.steps), "--eval-episodes", str(opts.eval_episodes),
-               "--eval-backend", opts.eval_backend, "--eval-every", str(eval_every),
-               "--run-dir", self.run_dir, "--resume"]
-        return cmd + list(self.extra) + list(opts.train_args or [])
-
-
-def run_dir_of(opts, part: str, env: str, algo: str, steps: int, variant: str = "") -> str:
-    name = f"{env}-{algo}-{rp.steps_label(steps)}" + (f"-{variant}" if variant else "")
-    return os.path.join(opts.runs, part, name)
-
-
-# --- which runs each part needs ------------------------------------------------------------------
-
-
-def table1_specs(opts) -> list[RunSpec]:
-    envs = list(opts.envs or TABLE1_ENVS) + ([] if opts.no_extra_env else list(TABLE1_EXTRA_ENVS))
-    steps = opts.steps_list or TABLE1_STEPS
-    return [RunSpec("table1", env, algo, st, run_dir_of(opts, "table1", env, algo, st))
-            for st in steps for env in envs for algo in TABLE1_ALGOS]
-
-
-def ablation_specs(opts) -> list[RunSpec]:
-    env, st = opts.ablation_env, opts.ablation_steps
-    base = RunSpec("table1", env, "csac", st, run_dir_of(opts, "table1", env, "csac", st), (), "baseline")
-    variants = [("noscale", ("--set", "value_scaling=False"), "value_scaling=False"),
-                ("aq-cql", ("--set", "alpha_q_mode=cql"), "alpha_q_mode=cql"),
-                ("aq-cql-linear", ("--set", "alpha_q_mode=cql_linear"), "alpha_q_mode=cql_linear"),
-                # --log-every 1000 (the default) is a multiple of 1, 50 and 500
-                ("calib1", ("--calib-every", "1"), "calib_every=1"),
-                ("calib500", ("--calib-every", "500"), "calib_every=500"),
-                ("ratio0.05", ("--calib-ratio", "0.05"), "calib_ratio=0.05"),
-                ("ratio0.2", ("--calib-ratio", "0.2"), "calib_ratio=0.2")]
-    return [base] + [RunSpec("ablations", env, "csac", st, run_dir_of(opts, "ablations", env, "csac", st, tag),
-                             flags, label) for tag, flags, label in variants]
-
-
-def grid_points(opts):
-    return list(itertools.product(opts.grid_alpha, opts.grid_alpha_q, opts.grid_actor_lr))
-
-
-def grid_tag(alpha, alpha_q, lr) -> str:
-    return f"a{alpha:g}-aq{alpha_q:g}-lr{lr:g}"
-
-
-def grid_specs(opts) -> list[RunSpec]:
-    env, st = opts.ablation_env, opts.ablation_steps
-    specs = []
-    for alpha, alpha_q, lr in grid_points(opts):
-        flags = ("--set", f"miscoverage={alpha}", "--set", f"alpha_q={alpha_q}", "--set", f"actor_lr={lr}",
-                 "--set", f"alpha_q_mode={opts.grid_alpha_q_mode}")
-        tag = grid_tag(alpha, alpha_q, lr)
-        specs.append(RunSpec("grid", env, "csac", st, run_dir_of(opts, "grid", env, "csac", st, tag), flags, tag))
-    return specs
-
-
-def grid_best_spec(opts, best_tag: str, flags: tuple) -> RunSpec:
-    env, st = opts.ablation_env, opts.ablation_steps
-    return RunSpec("grid", env, "csac", st, run_dir_of(opts, "grid", env, "csac", st, f"best-{best_tag}-fresh"),
-                   tuple(flags) + ("--seed", str(FRESH_SEED)), f"best {best_tag}, fresh seeds")
-
-
-def specs_for(part: str, opts) -> list[RunSpec]:
-    if part == "table1":
-        return table1_specs(opts)
-    if part in ("figure1", "stability"):
-        st = opts.ablation_steps
-        return [s for s in table1_specs(opts) if s.steps == st and s.algo in ("csac", "sac", "cql-tuned")
-                and s.env in TABLE1_ENVS]
-    if part == "ablations":
-        return ablation_specs(opts)
-    if part == "grid":
-        return grid_specs(opts)
-    if part == "theorems":
-        return [s for s in table1_specs(opts) if s.env == opts.ablation_env and s.algo in ("csac", "cql-tuned")
-                and s.steps == opts.ablation_steps]
-    if part == "report":
-        return []
-    raise ValueError(f"unknown part {part!r}; known: {', '.join(PARTS)}")
-
-
-# --- running --------------------------------------------------------------------------------------
-
-
-def dataset_problem(env: str) -> Optional[str]:
-    """Why the project dataset `env` cannot be used, or None when it exists or can be generated."""
-    from cac_jax.data.names import ENV_OF_DATASET
-    from cac_jax.data.paths import dataset_path
-    if env not in ENV_OF_DATASET:
-        return None  # a file path or Minari id: experiments.train reports a bad one
-    if dataset_path(env).exists():
-        return None
-    policy = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "datasets", "policies",
-                          f"{env}.msgpack")
-    if os.path.exists(policy) or env.endswith(("medium-replay", "medium-expert")):
-        return None  # generated on demand by experiments.train (medium-replay may need `make behavior`)
-    return (f"dataset {env} is missing ({dataset_path(env)}) and there is no behavior policy "
-            f"datasets/policies/{env}.msgpack to generate it: run `make behavior ENV_NAME={ENV_OF_DATASET[env]}` "
-            f"first (GPU), or point --env at a D4RL file")
-
-
-def execute(specs: Sequence[RunSpec], opts) -> dict[str, str]:
-    """Run the specs one after another; {run_dir: outcome}. Never raises for a failed run."""
-    outcome, seen = {}, set()
-    for spec in specs:
-        if spec.run_dir in seen:
-            continue
-        seen.add(spec.run_dir)
-        cmd = spec.argv(opts)
-        if os.path.exists(os.path.join(spec.run_dir, "summary.json")):
-            outcome[spec.run_dir] = "done"
-            if opts.dry_run:
-                print(f"# done, skipped: {spec.run_dir}")
-            continue
-        if opts.dry_run:
-            problem = dataset_problem(spec.env)
-            if problem:
-                print(f"# would be skipped: {problem}")
-            print(" ".join(cmd))
-            outcome[spec.run_dir] = "dry-run"
-            continue
-        problem = dataset_problem(spec.env)
-        if problem:
-            print(f"skipping {spec.run_dir}: {problem}", file=sys.stderr)
-            outcome[spec.run_dir] = "no dataset"
-            continue
-        print(f"\n=== {spec.part}: {spec.run_dir}\n{' '.join(cmd)}", flush=True)
-        rc = subprocess.call(cmd)
-        outcome[spec.run_dir] = "done" if rc == 0 else f"failed (exit {rc})"
-        if rc != 0:
-            print(f"run {spec.run_dir} failed with exit status {rc}; continuing with the next run", file=sys.stderr)
-    return outcome
 
 
 # --- aggregation per part -----------------------------------------------------------------------
@@ -334,54 +180,6 @@ def aggregate_grid(opts):
 
 
 # --- Theorems 3 and 4, measured -------------------------------------------------------------------
-
-
-def _raw_observations(obs, stats):
-    return np.asarray(obs) * np.asarray(stats.std) + np.asarray(stats.mean)
-
-
-def theorem4_fraction(csac_run_dir: str, cql_run_dir: str, split: str = "calib", seed_index: int = 0,
-                      batch: int = 65_536) -> dict:
-    """Fraction of dataset (s, a) with L(s, a) = Q1_csac(s, a) - q_alpha >= Q1_cql(s, a) (Theorem 4).
-
-    Both runs are restored with cac_jax.coverage.runs.load_run (same dataset; their splits must match).
-    Each critic sees observations normalized with its own run's statistics (cql-tuned normalizes states,
-    csac does not); Q-values of a run trained on scaled rewards are divided by that scale so both are in
-    return units. Q1 is used for both: it is the head csac calibrates. split: "calib" or "train" rows.
-    Returns {"fraction", "points", "q_alpha", "mean_lower_bound", "mean_q_cql", "median_gap"}."""
-    import jax
-    from cac_jax.agents import sac
-    from cac_jax.coverage.critics import critic_fns
-    from cac_jax.coverage.runs import load_run
-
-    lo_run = load_run(csac_run_dir, seed_index)
-    cql_run = load_run(cql_run_dir, seed_index)
-    ds_lo, ds_cql = getattr(lo_run.data, split), getattr(cql_run.data, split)
-    if ds_lo.size != ds_cql.size:
-        raise ValueError(f"the two runs hold different {split} splits ({ds_lo.size} vs {ds_cql.size} rows): "
-                         "train them on the same dataset, --calib-ratio and --split-seed")
-    raw = _raw_observations(ds_lo.observations, lo_run.stats)
-    if not np.allclose(raw, _raw_observations(ds_cql.observations, cql_run.stats), atol=1e-3):
-        raise ValueError(f"the two runs' {split} rows differ: not the same dataset/split")
-
-    def scale_of(run):
-        return run.reward_scale  # the factor build_run applied to the run's rewards
-
-    q1_lo, _ = critic_fns(lo_run.agent)
-    nets_cql = sac.make_networks(cql_run.agent.config, cql_run.agent.obs_dim, cql_run.agent.act_dim)
-    f_lo = jax.jit(lambda st, o, a: q1_lo(st, o, a))
-    f_cql = jax.jit(lambda p, o, a: nets_cql.critic.apply(p, o, a)[0])
-    q_lo, q_cql = [], []
-    for start in range(0, ds_lo.size, batch):
-        sl = slice(start, start + batch)
-        q_lo.append(np.asarray(f_lo(lo_run.state, ds_lo.observations[sl], ds_lo.actions[sl])))
-        q_cql.append(np.asarray(f_cql(cql_run.state.critic.params, ds_cql.observations[sl], ds_cql.actions[sl])))
-    q_alpha = float(np.asarray(lo_run.state.q_alpha))
-    lower = np.concatenate(q_lo) / scale_of(lo_run) - q_alpha / scale_of(lo_run)
-    q_c = np.concatenate(q_cql) / scale_of(cql_run)
-    gap = lower - q_c
-    return {"fraction": float(np.mean(gap >= 0)), "points": int(gap.size), "q_alpha": q_alpha,
-            "mean_lower_bound": float(lower.mean()), "mean_q_cql": float(q_c.mean()), "median_gap": float(np.median(gap))}
 
 
 def behavior_return(env: str) -> Optional[float]:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import report as rp
+from cac_jax import paper_runs
 from experiments import reproduce
 
 
@@ -68,8 +69,8 @@ def test_not_run_and_incomplete_rendering(tmp_path):
     opts = reproduce.build_parser().parse_args(["table1", "--runs", str(tmp_path / "runs"),
                                                 "--results", str(tmp_path / "res"), "--no-extra-env",
                                                 "--steps-list", "100000"])
-    make_run(reproduce.run_dir_of(opts, "table1", "hopper-medium", "csac", 100_000))
-    make_run(reproduce.run_dir_of(opts, "table1", "hopper-medium", "sac", 100_000), finished=False)
+    make_run(paper_runs.run_dir_of(opts, "table1", "hopper-medium", "csac", 100_000))
+    make_run(paper_runs.run_dir_of(opts, "table1", "hopper-medium", "sac", 100_000), finished=False)
     os.makedirs(opts.results)
     results = reproduce.aggregate_table1(opts)
     assert results[("hopper-medium", "csac", 100_000)].final_mean == pytest.approx(30.0)
@@ -124,7 +125,7 @@ def test_dry_run_table1_commands(tmp_path, capsys):
         assert "--resume" in tok
         assert get("--run-dir") == os.path.join(str(tmp_path), "table1",
                                                  f"{get('--env')}-{get('--algo')}-{rp.steps_label(int(get('--steps')))}")
-    assert combos == {(e, a, s) for e in ("hopper-medium", "halfcheetah-medium") for a in reproduce.TABLE1_ALGOS
+    assert combos == {(e, a, s) for e in ("hopper-medium", "halfcheetah-medium") for a in paper_runs.TABLE1_ALGOS
                       for s in (100_000, 1_000_000)}
     # the walker2d-medium extra row by default; a finished run is skipped
     make_run(os.path.join(str(tmp_path), "table1", "hopper-medium-csac-100k"))
@@ -148,13 +149,13 @@ def test_grid_aggregation_picks_best_and_heatmap(tmp_path):
     opts = reproduce.build_parser().parse_args(["grid", "--runs", str(tmp_path / "runs"), "--results",
                                                 str(tmp_path / "res"), "--grid-alpha", "0.1,0.2",
                                                 "--grid-alpha-q", "10", "--grid-actor-lr", "3e-5"])
-    specs = reproduce.grid_specs(opts)
+    specs = paper_runs.grid_specs(opts)
     make_run(specs[0].run_dir, {0: [1, 2, 3.0], 1: [1, 2, 5.0]})
     make_run(specs[1].run_dir, {0: [1, 2, 9.0], 1: [1, 2, 11.0]})
     os.makedirs(opts.results)
     rows, best = reproduce.aggregate_grid(opts)
     assert best is not None and "a0.2-aq10-lr3e-05" in best.run_dir and "fresh" in best.run_dir
-    assert best.extra[-2:] == ("--seed", str(reproduce.FRESH_SEED)) and "miscoverage=0.2" in best.extra
+    assert best.extra[-2:] == ("--seed", str(paper_runs.FRESH_SEED)) and "miscoverage=0.2" in best.extra
     assert os.path.getsize(os.path.join(opts.results, "grid.png")) > 1000
     md = open(os.path.join(opts.results, "grid.md")).read()
     assert "10.0 ± 1.4" in md and "not run" in md  # the fresh-seed re-run has not happened

@@ -58,7 +58,7 @@ def test_reload_restores_the_trained_state_and_the_same_data(toy):
 
 
 def test_theorem4_runs_on_two_trained_runs_in_return_units(toy):
-    from experiments.reproduce import theorem4_fraction
+    from cac_jax.coverage.theorem4 import theorem4_fraction
     out = theorem4_fraction(toy[1]["csac"], toy[1]["cql-tuned"])
     assert 0.0 <= out["fraction"] <= 1.0 and out["points"] > 0
     assert np.isfinite(out["mean_q_cql"]) and np.isfinite(out["mean_lower_bound"])

@@ -1,0 +1,91 @@
+"""Training runs as planned commands: a `RunSpec` is one `python -m experiments.train` invocation
+(resumable, with its own run directory), and `execute` runs a list of them one after another,
+skipping finished runs and runs whose dataset can be neither loaded nor generated. Shared by the
+paper reproduction and the baselines table."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from typing import NamedTuple, Optional, Sequence
+
+
+def steps_label(steps: int) -> str:
+    """100000 -> '100k', 1000000 -> '1M', 1234 -> '1234': run directories and tables use it."""
+    if steps % 1_000_000 == 0:
+        return f"{steps // 1_000_000}M"
+    if steps % 1000 == 0:
+        return f"{steps // 1000}k"
+    return str(steps)
+
+
+class RunSpec(NamedTuple):
+    """One training run: which part of the study it serves, what it trains and where it writes.
+    opts (for argv): seeds, eval_episodes, eval_backend and train_args (flags passed to every run)."""
+
+    part: str
+    env: str
+    algo: str
+    steps: int
+    run_dir: str
+    extra: tuple = ()           # further flags of experiments.train
+    variant: str = ""           # label in tables ("", "value_scaling=False", ...)
+    eval_every: Optional[int] = None  # updates between evaluations (default: 20 per run, at least 1000)
+
+    def argv(self, opts) -> list[str]:
+        eval_every = self.eval_every or max(1000, self.steps // 20)
+        cmd = [sys.executable, "-m", "experiments.train", "--env", self.env, "--algo", self.algo,
+               "--seeds", str(opts.seeds), "--steps", str(self.steps), "--eval-episodes", str(opts.eval_episodes),
+               "--eval-backend", opts.eval_backend, "--eval-every", str(eval_every),
+               "--run-dir", self.run_dir, "--resume"]
+        return cmd + list(self.extra) + list(opts.train_args or [])
+
+
+def dataset_problem(env: str) -> Optional[str]:
+    """Why the project dataset `env` cannot be used, or None when it exists or can be generated."""
+    from cac_jax.data.names import ENV_OF_DATASET
+    from cac_jax.data.paths import dataset_path
+    if env not in ENV_OF_DATASET:
+        return None  # a file path or Minari id: experiments.train reports a bad one
+    if dataset_path(env).exists():
+        return None
+    policy = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "datasets", "policies",
+                          f"{env}.msgpack")
+    if os.path.exists(policy) or env.endswith(("medium-replay", "medium-expert")):
+        return None  # generated on demand by experiments.train (medium-replay may need `make behavior`)
+    return (f"dataset {env} is missing ({dataset_path(env)}) and there is no behavior policy "
+            f"datasets/policies/{env}.msgpack to generate it: run `make behavior ENV_NAME={ENV_OF_DATASET[env]}` "
+            f"first (GPU), or point --env at a D4RL file")
+
+
+def execute(specs: Sequence[RunSpec], opts) -> dict[str, str]:
+    """Run the specs one after another; {run_dir: outcome}. Never raises for a failed run."""
+    outcome, seen = {}, set()
+    for spec in specs:
+        if spec.run_dir in seen:
+            continue
+        seen.add(spec.run_dir)
+        cmd = spec.argv(opts)
+        if os.path.exists(os.path.join(spec.run_dir, "summary.json")):
+            outcome[spec.run_dir] = "done"
+            if opts.dry_run:
+                print(f"# done, skipped: {spec.run_dir}")
+            continue
+        if opts.dry_run:
+            problem = dataset_problem(spec.env)
+            if problem:
+                print(f"# would be skipped: {problem}")
+            print(" ".join(cmd))
+            outcome[spec.run_dir] = "dry-run"
+            continue
+        problem = dataset_problem(spec.env)
+        if problem:
+            print(f"skipping {spec.run_dir}: {problem}", file=sys.stderr)
+            outcome[spec.run_dir] = "no dataset"
+            continue
+        print(f"\n=== {spec.part}: {spec.run_dir}\n{' '.join(cmd)}", flush=True)
+        rc = subprocess.call(cmd)
+        outcome[spec.run_dir] = "done" if rc == 0 else f"failed (exit {rc})"
+        if rc != 0:
+            print(f"run {spec.run_dir} failed with exit status {rc}; continuing with the next run", file=sys.stderr)
+    return outcome
