@@ -1,4 +1,4 @@
-"""Benchmark timing helpers and the benchmark report: no compiles, plain numbers."""
+"""Benchmark timing helpers, the benchmark report and its synthetic data: no training, plain numbers."""
 import json
 
 import jax.numpy as jnp
@@ -56,3 +56,12 @@ def test_merge_unites_seeds_and_notes_the_devices(tmp_path):
     assert merged["notes"] == ["merged runs from different devices: cpu and gpu"]
     text = bench_report.tables(merged)
     assert "| csac | 9,000 / 9,000 | 72,000 / 9,000 | 70.0 | - | - |" in text
+
+
+def test_synthetic_benchmark_data_is_hopper_sized_with_a_tenth_held_out():
+    import jax
+    from cac_jax import benchmarks
+    data = benchmarks.synthetic_data(2000, jax.random.PRNGKey(0))
+    assert (data.train.size, data.calib.size) == (1800, 200)
+    assert data.train.observations.shape[1] == benchmarks.OBS_DIM and data.calib.actions.shape[1] == benchmarks.ACT_DIM
+    assert benchmarks.train_config(5000).log_every == 1000 and benchmarks.train_config(150).log_every == 150
