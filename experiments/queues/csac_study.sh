@@ -67,6 +67,12 @@ case $stage in
     done
     sweep --env hopper-medium --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-iql-300k
     ;;
+  probe-hopper-50k)
+    # the smallest look at the randomised priors (a call of under 4 minutes): 2 seeds x prior 0/10
+    data hopper-medium
+    sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 50000 --eval-every 50000 \
+      --set target_pessimism=3 --set bc_weight=0.1 --axis prior_scale=0,10 --tag hopper-medium-csac-lcb-prior-probe-50k
+    ;;
   final-hopper-lcb)
     # the chosen csac-lcb cell (LCB_SET) at 300k, then CQL-tuned at 300k (IQL 300k: tune-hopper-100k)
     data hopper-medium
