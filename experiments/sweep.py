@@ -206,7 +206,7 @@ def lcb_policy_coverage(config, traced, states, policy_params, agent_policy, obs
 def main(argv=None):
     args = build_parser().parse_args(argv)
     from cac_jax.generation.make import make_missing
-    from experiments.train import parse_overrides
+    from cac_jax.overrides import parse_overrides
     try:
         axes = dict(parse_axis(a) for a in args.axis)
         config = agents.get_config(args.algo, **parse_overrides(args.set, agents.get_config(args.algo))).validate()

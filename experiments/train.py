@@ -14,16 +14,11 @@ Exit status: 0 done (or stopped as asked), 2 bad input (a message, nothing compi
 from __future__ import annotations
 
 import argparse
-import ast
-import csv
 import dataclasses
 import json
 import math
 import os
 import sys
-import time
-import types
-import typing
 
 import jax
 import jax.numpy as jnp
@@ -32,14 +27,16 @@ from tqdm.auto import tqdm
 
 from cac_jax import agents, normalization
 from cac_jax.checkpoint import Checkpointer, NoReadableCheckpoint
-from cac_jax.io import atomic_open, atomic_write_json
+from cac_jax.io import atomic_write_json
+from cac_jax.csvlog import CsvLog
+from cac_jax.overrides import parse_overrides
 from cac_jax.run import build_run, current_field_names
 from cac_jax.data import load_dataset
 from cac_jax.data.identity import check_same_dataset, dataset_record
 from cac_jax.data.registry import ENV_OF_DATASET
 from cac_jax.data.validate import ENV_DIMS
 from cac_jax.generation.make import make_missing  # a missing project dataset is generated
-from cac_jax.train import RunState, TrainConfig, make_trainer, validate_data
+from cac_jax.train import TrainConfig, make_trainer, validate_data
 from experiments.plots import plot_run
 
 # metrics whose non-finiteness means the run diverged
@@ -48,94 +45,6 @@ LOSS_KEYS = ("critic_loss", "actor_loss", "value_loss")
 
 class RunDiverged(RuntimeError):
     pass
-
-
-_NONE_WORDS = ("none", "null")
-_TRUE_WORDS = ("true", "1", "yes", "on")
-_FALSE_WORDS = ("false", "0", "no", "off")
-
-
-def _type_words(annotation) -> str:
-    """How a config field's type reads in an error message."""
-    args = typing.get_args(annotation)
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
-        inner = [a for a in args if a is not type(None)]
-        return f"{_type_words(inner[0]) if len(inner) == 1 else 'a value'} or None"
-    if annotation is tuple or typing.get_origin(annotation) is tuple:
-        return "a tuple of ints, one per layer: (64, 64), 64,64 or (64,) for one layer"
-    return {bool: "a bool (true/false)", int: "an int", float: "a float", str: "a string"}.get(
-        annotation, str(annotation))
-
-
-def parse_field_value(text: str, annotation):
-    """Parse `text` as a value of a config field annotated `annotation`; ValueError if it is not one.
-
-    bool: true/false/yes/no/on/off/1/0. int: a decimal integer. float: any float but NaN.
-    tuple (layer widths): '(64, 64)', '[64, 64]' or '64,64'; '(64,)' or '64,' is one layer, a bare
-        '64' is refused (one layer or two?).
-    Optional[X]: 'None' (or 'none', 'null') or an X. str: the text itself (quotes optional).
-    """
-    raw = text.strip()
-    args = typing.get_args(annotation)
-    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and type(None) in args:
-        if raw.lower() in _NONE_WORDS:
-            return None
-        inner = [a for a in args if a is not type(None)]
-        if len(inner) != 1:
-            raise ValueError
-        return parse_field_value(raw, inner[0])
-    if annotation is bool:
-        if raw.lower() in _TRUE_WORDS:
-            return True
-        if raw.lower() in _FALSE_WORDS:
-            return False
-        raise ValueError
-    if annotation is int:
-        if not raw.lstrip("+-").replace("_", "").isdigit():
-            raise ValueError
-        return int(raw)
-    if annotation is float:
-        value = float(raw)  # ValueError for 'abc'
-        if math.isnan(value):
-            raise ValueError
-        return value
-    if annotation is tuple or typing.get_origin(annotation) is tuple:
-        if raw[:1] not in "([" and "," not in raw:
-            raise ValueError  # a bare '64': one layer of 64 or (64, 64)? ask rather than guess
-        try:
-            value = ast.literal_eval(raw if raw[:1] in "([" else f"({raw})")
-        except (ValueError, SyntaxError, TypeError, MemoryError, RecursionError):
-            raise ValueError from None
-        if not isinstance(value, (tuple, list)) or not all(type(v) is int for v in value):
-            raise ValueError
-        return tuple(value)
-    if annotation is str:
-        if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"":
-            return raw[1:-1]
-        return raw
-    raise ValueError
-
-
-def parse_overrides(items, config) -> dict:
-    """['miscoverage=0.2', 'hidden=(64, 64)'] -> {'miscoverage': 0.2, 'hidden': (64, 64)}, each value parsed by
-    the type of that field of `config` (a config dataclass). Unknown fields keep their text, for
-    `agents.get_config` to refuse with the list of fields. ValueError says what was expected."""
-    hints = typing.get_type_hints(type(config))
-    name = type(config).__name__
-    out = {}
-    for item in items or []:
-        if "=" not in item:
-            raise ValueError(f"--set expects field=value, got {item!r}")
-        field, text = (part.strip() for part in item.split("=", 1))
-        if field not in hints:
-            out[field] = text
-            continue
-        try:
-            out[field] = parse_field_value(text, hints[field])
-        except ValueError:
-            raise ValueError(f"--set {field}={text}: {name}.{field} expects {_type_words(hints[field])}, "
-                             f"got {text!r}") from None
-    return out
 
 
 def build_parser():
@@ -243,47 +152,6 @@ def check_resume_config(run_dir, config):
         if json.dumps(old.get(field), sort_keys=True) != json.dumps(config.get(field), sort_keys=True):
             raise ValueError(f"--resume: {field!r} differs from the run directory's config.json "
                              f"({old.get(field)!r} there, {config.get(field)!r} now)")
-
-
-class CsvLog:
-    """CSV log whose header is fixed by its first row; rows beyond a step can be dropped (on resume,
-    anything written after the last checkpoint is discarded and redone). Every change rewrites the
-    whole file atomically, so a kill mid-write leaves the previous version, never a torn last row."""
-
-    def __init__(self, path):
-        self.path = path
-
-    def _read(self):
-        if not os.path.exists(self.path):
-            return None, []
-        with open(self.path, newline="") as f:
-            reader = csv.DictReader(f)
-            return reader.fieldnames, list(reader)
-
-    def steps(self) -> set[int]:
-        return {int(r["step"]) for r in self._read()[1]}
-
-    def truncate_after(self, step):
-        fields, rows = self._read()
-        if fields is None:
-            return
-        keep = [r for r in rows if int(r["step"]) <= step]
-        if not keep:
-            os.remove(self.path)
-            return
-        self._rewrite(fields, keep)
-
-    def append(self, rows):
-        if not rows:
-            return
-        fields, old = self._read()
-        self._rewrite(fields or list(rows[0].keys()), old + list(rows))
-
-    def _rewrite(self, fields, rows):
-        with atomic_open(self.path, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
-            writer.writeheader()
-            writer.writerows(rows)
 
 
 def metric_rows(metrics, start_step_rows=None):
