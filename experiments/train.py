@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from cac_jax import agents, normalization
 from cac_jax.checkpoint import Checkpointer, NoReadableCheckpoint
-from cac_jax.io import atomic_write_json
+from cac_jax.io import atomic_open, atomic_write_json
 from cac_jax.csvlog import CsvLog
 from cac_jax.overrides import parse_overrides
 from cac_jax.run import build_run, current_field_names
