@@ -123,12 +123,9 @@ def run_config(config, traced: dict, i=None):
     return dataclasses.replace(config, **values) if values else config
 
 
-def lcb_coverage(agent_cfg, traced, obs_dim, act_dim, state, calib, key, alphas, splits: int = 200):
-    """Theorem 1 on the trained critics: per run, q_hat (at that run's miscoverage, alphas [R]) from a
-    random half of the held-out rows, coverage of the other half, over `splits` random halvings.
-    Each run scores with its own config (`traced`: the grid's [R] values). Returns the per-run mean
-    coverage, its spread over splits and each run's target band."""
-    from cac_jax import conformal
+def grid_calibration_scores(agent_cfg, traced, obs_dim, act_dim, state, calib, key):
+    """csac-lcb's normalised scores on every held-out row for every run of a grid, each run scored
+    with its own config (`traced`: the grid's [R] values). state [R, ...] -> scores [R, n]."""
     from cac_jax.agents import csac_lcb
 
     def run_scores(s, hp):
@@ -136,8 +133,17 @@ def lcb_coverage(agent_cfg, traced, obs_dim, act_dim, state, calib, key, alphas,
         nets = csac_lcb.make_networks(cfg, obs_dim, act_dim)
         return csac_lcb.calibration_scores(cfg, nets, s, calib, key)[0]
 
-    scores = jax.vmap(run_scores)(state, traced)
-    scores = np.asarray(scores)
+    return jax.vmap(run_scores)(state, traced)
+
+
+def lcb_coverage(agent_cfg, traced, obs_dim, act_dim, state, calib, key, alphas, splits: int = 200):
+    """Theorem 1 on the trained critics: per run, q_hat (at that run's miscoverage, alphas [R]) from a
+    random half of the held-out rows, coverage of the other half, over `splits` random halvings.
+    Each run scores with its own config (`traced`: the grid's [R] values). Returns the per-run mean
+    coverage, its spread over splits and each run's target band."""
+    from cac_jax import conformal
+
+    scores = np.asarray(grid_calibration_scores(agent_cfg, traced, obs_dim, act_dim, state, calib, key))
     n_total = scores.shape[1]
     n_cal = n_total // 2
     rng = np.random.default_rng(0)
