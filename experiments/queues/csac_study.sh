@@ -5,7 +5,7 @@
 #   bash experiments/queues/csac_study.sh final-walker2d
 #   bash experiments/queues/csac_study.sh compare-hopper-100k  # one call: csac-lcb grid + CQL-tuned, IQL, csac
 #   bash experiments/queues/csac_study.sh next-hopper-100k     # target pessimism x diversity + baselines
-#   bash experiments/queues/csac_study.sh tune-hopper-100k     # weak BC anchors x target pessimism x priors + IQL 300k
+#   bash experiments/queues/csac_study.sh tune-hopper-100k     # weak BC anchors x priors, CQL-tuned 100k, then IQL 300k
 #   LCB_SET="--set ..." bash experiments/queues/csac_study.sh final-hopper-lcb  # that cell + CQL-tuned, 300k
 # Results go to $OUT (or results/sweeps) as each sweep finishes; datasets are made with the card's
 # recipe (Gymnasium, numpy policy) and checked against the card's content hash, so they are the
@@ -60,11 +60,13 @@ case $stage in
     # the final 4-seed runs); then IQL at the final length on the same machine and data
     data hopper-medium
     # three short programs, most important first, so a call cut short keeps what finished
-    for tp in 3 1; do
-      sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
-        --set target_pessimism=$tp --axis bc_weight=0.03,0.1 --axis prior_scale=0,10 \
-        --tag hopper-medium-csac-lcb-tp$tp-bc-prior-100k
-    done
+    lcb_grid() { sweep --env hopper-medium --algo csac-lcb --seeds 2 --steps 100000 --eval-every 50000 \
+        --set target_pessimism=$1 --axis bc_weight=0.03,0.1 --axis prior_scale=0,10 \
+        --tag hopper-medium-csac-lcb-tp$1-bc-prior-100k; }
+    lcb_grid 3
+    # the same-data, same-machine baseline the grid must beat
+    sweep --env hopper-medium --algo cql-tuned --seeds 4 --steps 100000 --eval-every 50000 --tag hopper-medium-cql-tuned-100k
+    lcb_grid 1
     sweep --env hopper-medium --algo iql --seeds 4 --steps 300000 --eval-every 100000 --tag hopper-medium-iql-300k
     ;;
   probe-hopper-50k)
