@@ -1,7 +1,9 @@
 """Training runs as planned commands: a `RunSpec` is one `python -m experiments.train` invocation
-(resumable, with its own run directory), and `execute` runs a list of them one after another,
-skipping finished runs and runs whose dataset can be neither loaded nor generated. Shared by the
-paper reproduction and the baselines table."""
+(resumable, with its own run directory), a `SweepSpec` one `python -m experiments.sweep` program
+(a seeds x hyperparameter grid trained as one vmapped program, `cac_jax.sharding`), and `execute`
+runs a list of them one after another, skipping finished ones (summary.json written) and those
+whose dataset can be neither loaded nor generated. Shared by the paper reproduction and the
+baselines table."""
 from __future__ import annotations
 
 import os
@@ -33,12 +35,48 @@ class RunSpec(NamedTuple):
     eval_every: Optional[int] = None  # updates between evaluations (default: 20 per run, at least 1000)
 
     def argv(self, opts) -> list[str]:
-        eval_every = self.eval_every or max(1000, self.steps // 20)
-        cmd = [sys.executable, "-m", "experiments.train", "--env", self.env, "--algo", self.algo,
-               "--seeds", str(opts.seeds), "--steps", str(self.steps), "--eval-episodes", str(opts.eval_episodes),
-               "--eval-backend", opts.eval_backend, "--eval-every", str(eval_every),
-               "--run-dir", self.run_dir, "--resume"]
+        cmd = [sys.executable, "-m", "experiments.train", *_common_flags(self, opts), "--run-dir", self.run_dir,
+               "--resume"]
         return cmd + list(self.extra) + list(opts.train_args or [])
+
+
+class SweepSpec(NamedTuple):
+    """One grid of runs as ONE compiled program (`experiments.sweep`): every combination of `axes`
+    (((field, (v1, v2, ...)), ...), fields the agent takes traced: `cac_jax.sharding.sweepable_fields`)
+    times opts.seeds seeds starting at `seed`, with the config overrides `fixed` ("field=value", ...).
+    Writes <run_dir>/{config,metrics,eval,runs,summary}: eval.csv has one row per run and evaluation,
+    with the run's seed and axis values. Not resumable: an interrupted sweep starts again from update 0.
+    opts (for argv) as for RunSpec; train_args go to the sweep too (it takes --set, --batch-size,
+    --calib-every, --calib-ratio, --log-every, --split-seed, --eval-env)."""
+
+    part: str
+    env: str
+    algo: str
+    steps: int
+    run_dir: str
+    axes: tuple = ()
+    fixed: tuple = ()
+    seed: int = 0
+    variant: str = ""
+    eval_every: Optional[int] = None
+
+    def argv(self, opts) -> list[str]:
+        cmd = [sys.executable, "-m", "experiments.sweep", *_common_flags(self, opts), "--seed", str(self.seed),
+               "--out", os.path.dirname(self.run_dir) or ".", "--tag", os.path.basename(self.run_dir)]
+        for field, values in self.axes:
+            cmd += ["--axis", f"{field}=" + ",".join(repr(float(v)) for v in values)]
+        for override in self.fixed:
+            cmd += ["--set", override]
+        return cmd + list(opts.train_args or [])
+
+
+def _common_flags(spec, opts) -> list[str]:
+    """The flags experiments.train and experiments.sweep share: data, algorithm, budget, evaluation
+    (every steps/20 updates, at least 1000, unless the spec says)."""
+    eval_every = spec.eval_every or max(1000, spec.steps // 20)
+    return ["--env", spec.env, "--algo", spec.algo, "--seeds", str(opts.seeds), "--steps", str(spec.steps),
+            "--eval-episodes", str(opts.eval_episodes), "--eval-backend", opts.eval_backend,
+            "--eval-every", str(eval_every)]
 
 
 def dataset_problem(env: str) -> Optional[str]:
@@ -58,8 +96,9 @@ def dataset_problem(env: str) -> Optional[str]:
             f"first (GPU), or point --env at a D4RL file")
 
 
-def execute(specs: Sequence[RunSpec], opts) -> dict[str, str]:
-    """Run the specs one after another; {run_dir: outcome}. Never raises for a failed run."""
+def execute(specs: Sequence, opts) -> dict[str, str]:
+    """Run the specs (RunSpec or SweepSpec) one after another; {run_dir: outcome}. Never raises for a
+    failed run."""
     outcome, seen = {}, set()
     for spec in specs:
         if spec.run_dir in seen:

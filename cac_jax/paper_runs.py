@@ -1,5 +1,6 @@
 """Which training runs each part of the paper reproduction needs (Table 1, Figure 1, stability,
-ablations, the hyperparameter grid, Theorems 3/4), as `RunSpec`s with their run directories.
+ablations, the hyperparameter grid, Theorems 3/4), as `RunSpec`s with their run directories; the
+grid is one `SweepSpec`, all its points x seeds in one vmapped program.
 opts: the reproduction's parsed arguments (runs, envs, steps_list, no_extra_env, ablation_env,
 ablation_steps, grid_alpha, grid_alpha_q, grid_actor_lr, grid_alpha_q_mode)."""
 from __future__ import annotations
@@ -7,7 +8,7 @@ from __future__ import annotations
 import itertools
 import os
 
-from cac_jax.launch import RunSpec, steps_label
+from cac_jax.launch import RunSpec, SweepSpec, steps_label
 
 PARTS = ("table1", "figure1", "stability", "ablations", "grid", "theorems", "report")
 TABLE1_ENVS = ("hopper-medium", "halfcheetah-medium")
@@ -22,8 +23,8 @@ FRESH_SEED = 1000  # the best grid setting is re-run with seeds 1000.. (the grid
 
 
 def run_dir_of(opts, part: str, env: str, algo: str, steps: int, variant: str = "") -> str:
-    """<opts.runs>/<part>/<env>-<algo>-<steps label>[-<variant>]."""
-    name = f"{env}-{algo}-{steps_label(steps)}" + (f"-{variant}" if variant else "")
+    """<opts.runs>/<part>/<env>-<algo>-<steps label>[-<variant>] (a file path's base name for env)."""
+    name = f"{os.path.basename(env)}-{algo}-{steps_label(steps)}" + (f"-{variant}" if variant else "")
     return os.path.join(opts.runs, part, name)
 
 
@@ -50,6 +51,7 @@ def ablation_specs(opts) -> list[RunSpec]:
 
 
 def grid_points(opts):
+    """[(miscoverage, alpha_q, actor_lr)] in the sweep's cell order (the first axis varies slowest)."""
     return list(itertools.product(opts.grid_alpha, opts.grid_alpha_q, opts.grid_actor_lr))
 
 
@@ -57,24 +59,30 @@ def grid_tag(alpha, alpha_q, lr) -> str:
     return f"a{alpha:g}-aq{alpha_q:g}-lr{lr:g}"
 
 
-def grid_specs(opts) -> list[RunSpec]:
+GRID_FIELDS = ("miscoverage", "alpha_q", "actor_lr")  # the axes of grid_points, in order
+
+
+def _grid_sweep(opts, run_dir: str, axes, seed: int, variant: str) -> SweepSpec:
+    return SweepSpec("grid", opts.ablation_env, "csac", opts.ablation_steps, run_dir, tuple(zip(GRID_FIELDS, axes)),
+                     (f"alpha_q_mode={opts.grid_alpha_q_mode}",), seed, variant)
+
+
+def grid_spec(opts) -> SweepSpec:
+    """The whole grid (grid_points x opts.seeds seeds) as one vmapped program of experiments.sweep."""
     env, st = opts.ablation_env, opts.ablation_steps
-    specs = []
-    for alpha, alpha_q, lr in grid_points(opts):
-        flags = ("--set", f"miscoverage={alpha}", "--set", f"alpha_q={alpha_q}", "--set", f"actor_lr={lr}",
-                 "--set", f"alpha_q_mode={opts.grid_alpha_q_mode}")
-        tag = grid_tag(alpha, alpha_q, lr)
-        specs.append(RunSpec("grid", env, "csac", st, run_dir_of(opts, "grid", env, "csac", st, tag), flags, tag))
-    return specs
+    axes = (opts.grid_alpha, opts.grid_alpha_q, opts.grid_actor_lr)
+    return _grid_sweep(opts, run_dir_of(opts, "grid", env, "csac", st), axes, 0, "grid")
 
 
-def grid_best_spec(opts, best_tag: str, flags: tuple) -> RunSpec:
-    env, st = opts.ablation_env, opts.ablation_steps
-    return RunSpec("grid", env, "csac", st, run_dir_of(opts, "grid", env, "csac", st, f"best-{best_tag}-fresh"),
-                   tuple(flags) + ("--seed", str(FRESH_SEED)), f"best {best_tag}, fresh seeds")
+def grid_best_spec(opts, alpha, alpha_q, lr) -> SweepSpec:
+    """The best grid point re-run with fresh seeds (FRESH_SEED..), as a one-cell sweep: the same
+    program as the grid's, so the values reach the agent the same way (traced float32)."""
+    env, st, tag = opts.ablation_env, opts.ablation_steps, grid_tag(alpha, alpha_q, lr)
+    return _grid_sweep(opts, run_dir_of(opts, "grid", env, "csac", st, f"best-{tag}-fresh"),
+                       ((alpha,), (alpha_q,), (lr,)), FRESH_SEED, f"best {tag}, fresh seeds")
 
 
-def specs_for(part: str, opts) -> list[RunSpec]:
+def specs_for(part: str, opts) -> list:
     if part == "table1":
         return table1_specs(opts)
     if part in ("figure1", "stability"):
@@ -84,7 +92,7 @@ def specs_for(part: str, opts) -> list[RunSpec]:
     if part == "ablations":
         return ablation_specs(opts)
     if part == "grid":
-        return grid_specs(opts)
+        return [grid_spec(opts)]
     if part == "theorems":
         return [s for s in table1_specs(opts) if s.env == opts.ablation_env and s.algo in ("csac", "cql-tuned")
                 and s.steps == opts.ablation_steps]

@@ -143,11 +143,21 @@ def run_status(run_dir: str) -> str:
 
 def summarize_run(run_dir: str) -> ScoreSummary:
     """The scores of one run directory; `missing()` when it has no eval.csv."""
+    return summarize_cells(run_dir, [{}])[0]
+
+
+def summarize_cells(run_dir: str, cells: Sequence[Mapping[str, float]]) -> list[ScoreSummary]:
+    """The scores of each cell of a grid run together (an experiments.sweep directory): cell i is
+    the eval.csv rows whose columns hold cells[i]'s values, compared in float32 (the precision the
+    sweep trains with); {} is every row. `missing()` for a cell without rows."""
     status = run_status(run_dir)
     path = os.path.join(run_dir, "eval.csv")
-    if status == NOT_RUN or not os.path.exists(path):
-        return missing(status if status != "ok" else NOT_RUN)
-    return summarize_scores(read_csv(path), status)
+    rows = read_csv(path) if status != NOT_RUN and os.path.exists(path) else []
+    out = []
+    for cell in cells:
+        mine = [r for r in rows if all(np.float32(r[k]) == np.float32(v) for k, v in cell.items())]
+        out.append(summarize_scores(mine, status) if mine else missing(status if status != "ok" else NOT_RUN))
+    return out
 
 
 # --- tables --------------------------------------------------------------------------------------

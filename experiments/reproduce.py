@@ -11,6 +11,10 @@ runs/reproduce/<part>/<env>-<algo>-<steps>[-<variant>], 4 vmapped seeds, 10 eval
 MJX evaluation and `--resume` (an interrupted part continues where its checkpoints stop); (b) prints them
 with --dry-run; (c) runs them one after another, skipping runs whose summary.json exists; (d) aggregates
 the run directories into results/*.csv, *.md, *.png. Absent runs are reported as "not run", never filled in.
+The grid is the exception to one process per run: all its points x seeds are ONE `python -m
+experiments.sweep` program (`cac_jax.sharding`: miscoverage, alpha_q and the actor learning rate are
+traced per run), writing runs/reproduce/grid/<env>-csac-<steps>/; a sweep does not resume (an
+interrupted grid starts again), and the best point's fresh-seed re-run is a one-cell sweep.
 
 Figure 1 and the stability study read the Table 1 run directories (their metrics.csv has q_alpha,
 q_tilde and the mean/std of Q per 1000 updates, and Table 1 evaluates every steps/20 updates), so they
@@ -28,9 +32,9 @@ import numpy as np
 
 from cac_jax.coverage.theorem4 import theorem4_fraction
 from cac_jax.launch import execute
-from cac_jax.paper_runs import (ABLATION_ENV, FRESH_SEED, GRID_ACTOR_LR, GRID_ALPHA, GRID_ALPHA_Q, PARTS, TABLE1_ENVS,
-                                ablation_specs, grid_best_spec, grid_points, grid_specs, run_dir_of, specs_for,
-                                table1_specs)
+from cac_jax.paper_runs import (ABLATION_ENV, FRESH_SEED, GRID_ACTOR_LR, GRID_ALPHA, GRID_ALPHA_Q, GRID_FIELDS, PARTS,
+                                TABLE1_ENVS, ablation_specs, grid_best_spec, grid_points, grid_spec, grid_tag,
+                                run_dir_of, specs_for, table1_specs)
 from experiments import report as rp
 
 
@@ -120,15 +124,15 @@ def aggregate_stability(opts) -> list[dict]:
     return rows_out
 
 
+def _score_row(variant, spec, s) -> dict:
+    return {"variant": variant, "env": spec.env, "steps": spec.steps, "status": s.status, "seeds": s.seeds,
+            "final_mean": rp.fmt(s.final_mean, 3), "final_std": rp.fmt(s.final_std, 3), "ci95_low": rp.fmt(s.ci_low, 3),
+            "ci95_high": rp.fmt(s.ci_high, 3), "best_during_training_mean": rp.fmt(s.best_mean, 3),
+            "run_dir": spec.run_dir, "_s": s}
+
+
 def _variant_rows(specs) -> list[dict]:
-    rows = []
-    for spec in specs:
-        s = rp.summarize_run(spec.run_dir)
-        rows.append({"variant": spec.variant, "env": spec.env, "steps": spec.steps, "status": s.status,
-                     "seeds": s.seeds, "final_mean": rp.fmt(s.final_mean, 3), "final_std": rp.fmt(s.final_std, 3),
-                     "ci95_low": rp.fmt(s.ci_low, 3), "ci95_high": rp.fmt(s.ci_high, 3),
-                     "best_during_training_mean": rp.fmt(s.best_mean, 3), "run_dir": spec.run_dir, "_s": s})
-    return rows
+    return [_score_row(spec.variant, spec, rp.summarize_run(spec.run_dir)) for spec in specs]
 
 
 def _variant_md(rows) -> str:
@@ -147,14 +151,14 @@ def aggregate_ablations(opts) -> list[dict]:
 
 
 def aggregate_grid(opts):
-    """Writes grid.csv/md and the heat map; returns (rows, best spec or None)."""
-    specs = grid_specs(opts)
-    rows = _variant_rows(specs)
-    for r, (alpha, alpha_q, lr) in zip(rows, grid_points(opts)):
-        r.update(alpha=alpha, alpha_q=alpha_q, actor_lr=lr)
-    done = [(r, s) for r, s in zip(rows, specs) if r["_s"].status == "ok"]
-    best = max(done, key=lambda rs: rs[0]["_s"].final_mean) if done else None
-    best_spec = grid_best_spec(opts, best[1].variant, best[1].extra) if best else None
+    """Writes grid.csv/md and the heat map from the grid's sweep directory (one program, every point x
+    seed); returns (rows, the best point's fresh-seed SweepSpec or None)."""
+    spec, points = grid_spec(opts), grid_points(opts)
+    cells = rp.summarize_cells(spec.run_dir, [dict(zip(GRID_FIELDS, p)) for p in points])
+    rows = [dict(_score_row(grid_tag(*p), spec, s), alpha=p[0], alpha_q=p[1], actor_lr=p[2])
+            for p, s in zip(points, cells)]
+    done = [(r, p) for r, p in zip(rows, points) if r["_s"].status == "ok"]
+    best_spec = grid_best_spec(opts, *max(done, key=lambda pair: pair[0]["_s"].final_mean)[1]) if done else None
     best_rows = _variant_rows([best_spec]) if best_spec else []
     fields = ["variant", "alpha", "alpha_q", "actor_lr", "status", "seeds", "final_mean", "final_std", "ci95_low",
               "ci95_high", "best_during_training_mean", "run_dir"]
@@ -172,7 +176,8 @@ def aggregate_grid(opts):
                         "alpha_q", "alpha")
     body = (STAT_NOTE + f"\nConformal SAC on {opts.ablation_env}, {rp.steps_label(opts.ablation_steps)} updates, "
             f"alpha_q_mode={opts.grid_alpha_q_mode} (the reading that uses alpha_q). Selection is on the final "
-            f"score; the best setting is re-run with fresh seeds ({FRESH_SEED}..) to remove the selection bias.\n\n"
+            f"score; the best setting is re-run with fresh seeds ({FRESH_SEED}..) to remove the selection bias. All "
+            f"points x seeds trained as one vmapped program (experiments.sweep, {spec.run_dir}).\n\n"
             + _variant_md(rows) + ("\nBest setting, fresh seeds:\n\n" + _variant_md(best_rows) if best_rows
                                    else "\nBest setting re-run: not run (the grid has no finished run yet)\n"))
     _write_md(os.path.join(opts.results, "grid.md"), "Hyperparameter grid", body)
@@ -328,7 +333,9 @@ def build_parser():
     p.add_argument("--grid-actor-lr", type=_floats, default=GRID_ACTOR_LR)
     p.add_argument("--grid-alpha-q-mode", default="cql", choices=("cql", "cql_linear"))
     p.add_argument("--train-args", nargs=argparse.REMAINDER, default=None,
-                   help="passed on to every experiments.train call (last on the line)")
+                   help="passed on to every experiments.train call and to the grid's experiments.sweep (last on "
+                        "the line; the sweep takes --set, --batch-size, --calib-every, --calib-ratio, --log-every, "
+                        "--split-seed, --eval-env)")
     return p
 
 
@@ -337,7 +344,8 @@ def run_part(part: str, opts) -> None:
         execute(specs_for(part, opts), opts)
     if opts.dry_run:
         if part == "grid":
-            print(f"# after the grid: the best setting (highest final score) re-run with --seed {FRESH_SEED}")
+            print(f"# after the grid: the best setting (highest final score) re-run as a one-cell sweep with --seed "
+                  f"{FRESH_SEED}")
         return
     os.makedirs(opts.results, exist_ok=True)
     if part == "table1":

@@ -133,32 +133,89 @@ def test_dry_run_table1_commands(tmp_path, capsys):
     assert len(lines) == 6 * 3 * 2 - 1 and sum("walker2d-medium" in ln for ln in lines) == 12
 
 
-def test_dry_run_ablations_and_grid(tmp_path, capsys):
+def test_dry_run_ablations(tmp_path, capsys):
     lines = _train_lines(capsys, ["ablations", "--dry-run", "--runs", str(tmp_path)])
     joined = " ".join(ln + " " for ln in lines)
     for flag in ("--set value_scaling=False", "--set alpha_q_mode=cql ", "--set alpha_q_mode=cql_linear",
                  "--calib-every 1 ", "--calib-every 500", "--calib-ratio 0.05", "--calib-ratio 0.2"):
         assert flag in joined, flag
     assert len(lines) == 8  # baseline (the Table 1 run) + 7 variants
-    lines = _train_lines(capsys, ["grid", "--dry-run", "--runs", str(tmp_path)])
-    assert len(lines) == 27 and len(set(lines)) == 27
-    assert all("--set alpha_q_mode=cql" in ln for ln in lines)
+
+
+def test_dry_run_grid_is_one_sweep_program(tmp_path, capsys):
+    # the grid is ONE experiments.sweep command (the in-program grid of cac_jax.sharding), not one
+    # experiments.train process per point; its line parses with the sweep's own parser
+    from cac_jax import agents, sharding
+    from experiments import sweep
+
+    assert reproduce.main(["grid", "--dry-run", "--runs", str(tmp_path), "--train-args", "--batch-size", "128"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert not [ln for ln in out if "experiments.train" in ln]
+    lines = [ln for ln in out if "experiments.sweep" in ln]
+    assert len(lines) == 1
+    tokens = lines[0].split()
+    args = sweep.build_parser().parse_args(tokens[tokens.index("experiments.sweep") + 1:])
+    assert (args.env, args.algo, args.seeds, args.seed, args.steps) == ("hopper-medium", "csac", 4, 0, 100_000)
+    assert (args.eval_episodes, args.eval_backend, args.eval_every, args.batch_size) == (10, "mjx", 5000, 128)
+    assert os.path.join(args.out, args.tag) == os.path.join(str(tmp_path), "grid", "hopper-medium-csac-100k")
+    assert args.set == ["alpha_q_mode=cql"]
+    axes = dict(sweep.parse_axis(a) for a in args.axis)
+    assert axes == {"miscoverage": list(paper_runs.GRID_ALPHA), "alpha_q": list(paper_runs.GRID_ALPHA_Q),
+                    "actor_lr": list(paper_runs.GRID_ACTOR_LR)}
+    # every point x seed is a row of the one program, in the order aggregate_grid reads the cells
+    hparams, seeds, cell = sweep.grid_cells(axes, list(range(4)))
+    assert len(seeds) == 27 * 4 and int(cell.max()) == 26
+    opts = reproduce.build_parser().parse_args(["grid", "--runs", str(tmp_path)])
+    for c, point in enumerate(paper_runs.grid_points(opts)):
+        row = int(np.flatnonzero(cell == c)[0])
+        assert tuple(float(hparams[k][row]) for k in paper_runs.GRID_FIELDS) == tuple(
+            float(np.float32(v)) for v in point)
+    config = agents.get_config("csac", alpha_q_mode="cql")
+    sharding.check_grid("csac", config, hparams, calib_size=100_000)  # alpha_q and actor_lr trace in one program
+
+
+def make_sweep_dir(run_dir, cells, finished=True):
+    """A hand-made experiments.sweep directory: cells {(miscoverage, alpha_q, actor_lr): {seed: scores}};
+    the axis columns hold float32 values, as the sweep writes them."""
+    rows = []
+    for (alpha, alpha_q, lr), scores in cells.items():
+        for i, step in enumerate((1000, 2000, 3000)):
+            for seed, vals in scores.items():
+                rows.append({"run": len(rows), "seed": seed, "miscoverage": float(np.float32(alpha)),
+                             "alpha_q": float(np.float32(alpha_q)), "actor_lr": float(np.float32(lr)), "step": step,
+                             "normalized_score": vals[i], "return_mean": vals[i] * 10})
+    write_rows(os.path.join(run_dir, "eval.csv"), rows)
+    if finished:
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump({"steps": 3000}, f)
 
 
 def test_grid_aggregation_picks_best_and_heatmap(tmp_path):
     opts = reproduce.build_parser().parse_args(["grid", "--runs", str(tmp_path / "runs"), "--results",
                                                 str(tmp_path / "res"), "--grid-alpha", "0.1,0.2",
                                                 "--grid-alpha-q", "10", "--grid-actor-lr", "3e-5"])
-    specs = paper_runs.grid_specs(opts)
-    make_run(specs[0].run_dir, {0: [1, 2, 3.0], 1: [1, 2, 5.0]})
-    make_run(specs[1].run_dir, {0: [1, 2, 9.0], 1: [1, 2, 11.0]})
+    make_sweep_dir(paper_runs.grid_spec(opts).run_dir, {(0.1, 10.0, 3e-5): {0: [1, 2, 3.0], 1: [1, 2, 5.0]},
+                                                        (0.2, 10.0, 3e-5): {0: [1, 2, 9.0], 1: [1, 2, 11.0]}})
     os.makedirs(opts.results)
     rows, best = reproduce.aggregate_grid(opts)
+    assert [r["_s"].final_mean for r in rows] == [4.0, 10.0]
     assert best is not None and "a0.2-aq10-lr3e-05" in best.run_dir and "fresh" in best.run_dir
-    assert best.extra[-2:] == ("--seed", str(paper_runs.FRESH_SEED)) and "miscoverage=0.2" in best.extra
+    assert best.seed == paper_runs.FRESH_SEED
+    assert best.axes == (("miscoverage", (0.2,)), ("alpha_q", (10.0,)), ("actor_lr", (3e-5,)))
     assert os.path.getsize(os.path.join(opts.results, "grid.png")) > 1000
     md = open(os.path.join(opts.results, "grid.md")).read()
     assert "10.0 ± 1.4" in md and "not run" in md  # the fresh-seed re-run has not happened
+    # the fresh-seed re-run, once made, is read back from its own (one-cell) sweep directory
+    make_sweep_dir(best.run_dir, {(0.2, 10.0, 3e-5): {1000: [1, 2, 7.0], 1001: [1, 2, 9.0]}})
+    reproduce.aggregate_grid(opts)
+    grid_rows = rp.read_csv(os.path.join(opts.results, "grid.csv"))
+    assert [r["final_mean"] for r in grid_rows] == ["4.000", "10.000", "8.000"]
+    # an unfinished sweep reports its cells as incomplete
+    opts.grid_alpha = (0.1, 0.2, 0.3)
+    make_sweep_dir(paper_runs.grid_spec(opts).run_dir, {(0.1, 10.0, 3e-5): {0: [1, 2, 3.0]}}, finished=False)
+    os.remove(os.path.join(paper_runs.grid_spec(opts).run_dir, "summary.json"))
+    rows, _ = reproduce.aggregate_grid(opts)
+    assert [r["status"] for r in rows] == ["incomplete", "incomplete", "incomplete"]
 
 
 def test_theorems_without_runs_say_not_run(tmp_path):
