@@ -40,8 +40,7 @@ from cac_jax.bangbang.evaluation import (DI_EXTRA, METRIC_KEYS, di_controller, d
                                          gym_act_fn, trace_metrics)
 from cac_jax.bangbang.plots import plot_action_traces, plot_di_traces, plot_switch_counts
 from cac_jax.bangbang.tables import findings, markdown_table, per_seed, summarize_rows
-from cac_jax.bangbang.variants import VARIANTS, decision_params, to_device, train_variants, uses_memory
-from cac_jax.data import split_by_episode
+from cac_jax.bangbang.variants import VARIANTS, build_variants, decision_params, train_variants, uses_memory
 from cac_jax.train import TrainConfig
 
 # --- double integrator ------------------------------------------------------------------------
@@ -52,14 +51,14 @@ def run_double_integrator(args, out_dir: Path):
     env = di.make_env(env_cfg)
     data_key, eval_key, split_seed = jax.random.PRNGKey(args.seed), jax.random.PRNGKey(10_000 + args.seed), args.seed
     dataset = di.generate_dataset(data_key, args.di_episodes, env_cfg)
-    data = split_by_episode(dataset, calib_ratio=0.2, seed=split_seed)
-    print(f"double integrator: {dataset.size} transitions, {int(dataset.episode_ids.max()) + 1} episodes "
-          f"(train {data.train.size}, calib {data.calib.size})")
     steps = args.steps or 20_000
     train_cfg = TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=min(1000, steps))
     base = dict(hidden=(64, 64), lr=1e-3, gamma=0.99, miscoverage=args.alpha)
-    presets = {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}
-    trained = train_variants(presets, 2, 1, train_cfg, to_device(data), args.seeds)
+    runs = build_variants(presets_with(base), dataset, 0.2, split_seed)
+    data = runs["csac-bangbang"].data
+    print(f"double integrator: {dataset.size} transitions, {int(dataset.episode_ids.max()) + 1} episodes "
+          f"(train {data.train.size}, calib {data.calib.size})")
+    trained = train_variants(runs, train_cfg, args.seeds)
 
     x0s = jax.vmap(lambda k: env.reset(k)[1])(jax.random.split(eval_key, args.eval_episodes))
     ref = di_rollouts(env, lambda: (di.memoryless(lambda o: di.reference_control(o, env_cfg.dt)), None), x0s, eval_key)
@@ -89,8 +88,8 @@ def run_double_integrator(args, out_dir: Path):
         record(f"behaviour-eps{eps}", "-", -1, m)
 
     for agent, rule in VARIANTS:
-        tools, state, _, _ = trained[agent]
-        params = decision_params(tools, state, rule)
+        tools = trained[agent].tools
+        params = decision_params(tools, trained[agent].state, rule)
 
         def one_seed(p, starts):
             return di_rollouts(env, lambda: di_controller(tools, p, rule), starts, eval_key)
@@ -102,15 +101,13 @@ def run_double_integrator(args, out_dir: Path):
         episode_sets[(agent, rule)] = m
         traces[(agent, rule)] = jax.device_get(jax.tree.map(lambda x: x[0], jax.jit(jax.vmap(one_seed, in_axes=(0, None)))(params, named_starts)))
 
-    thresholds = {p: np.asarray(trained[p][1].group_thresholds) for p in trained}
     write_rows(out_dir / "double_integrator_runs.csv", rows)
     write_training_curves(out_dir / "double_integrator_training.csv", trained)
     plot_di_traces(out_dir / "double_integrator_traces.png", traces, named_starts, env_cfg)
     plot_switch_counts(out_dir / "double_integrator_switches.png", rows, "double integrator")
     return {"task": "double_integrator", "rows": rows, "dataset_size": dataset.size,
             "episodes": int(dataset.episode_ids.max()) + 1, "calib_size": data.calib.size,
-            "train_cfg": dataclasses.asdict(train_cfg), "agent_cfg": base,
-            "seconds": {p: trained[p][3] for p in trained}, "thresholds": thresholds,
+            "train_cfg": dataclasses.asdict(train_cfg), "agent_cfg": base, **training_facts(trained),
             "eval_episodes": args.eval_episodes}
 
 
@@ -122,16 +119,14 @@ def run_cartpole(args, out_dir: Path):
     from cac_jax.bangbang.corners import gym_trace_rollout
 
     dataset = cp.generate_dataset(args.cartpole_episodes, seed=args.seed)
-    data = split_by_episode(dataset, calib_ratio=0.2, seed=args.seed)
-    stats = normalization.fit(data.train)
-    data = normalization.normalise(data, stats)
-    print(f"cartpole: {dataset.size} transitions, {int(dataset.episode_ids.max()) + 1} episodes "
-          f"(train {data.train.size}, calib {data.calib.size})")
     steps = args.steps or 20_000
     train_cfg = TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=min(1000, steps))
     base = dict(hidden=(64, 64), lr=1e-3, gamma=0.99, miscoverage=args.alpha, normalize_states=True)
-    presets = {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}
-    trained = train_variants(presets, 4, 1, train_cfg, to_device(data), args.seeds)
+    runs = build_variants(presets_with(base), dataset, 0.2, args.seed)
+    data, stats = runs["csac-bangbang"].data, runs["csac-bangbang"].obs_stats
+    print(f"cartpole: {dataset.size} transitions, {int(dataset.episode_ids.max()) + 1} episodes "
+          f"(train {data.train.size}, calib {data.calib.size})")
+    trained = train_variants(runs, train_cfg, args.seeds)
 
     rows, trace_examples = [], {}
 
@@ -149,8 +144,8 @@ def run_cartpole(args, out_dir: Path):
     record("heuristic", "-", -1, {k: v[0] for k, v in trace_metrics(tr).items()})
     trace_examples[("heuristic", "-")] = tr.actions[0, 0, :, 0], tr.valid[0, 0]
     for agent, rule in VARIANTS:
-        tools, state, _, _ = trained[agent]
-        params = decision_params(tools, state, rule)
+        tools = trained[agent].tools
+        params = decision_params(tools, trained[agent].state, rule)
         tr = gym_trace_rollout(cp.make_env, gym_act_fn(tools, params, rule, stats), args.seeds,
                                args.eval_episodes, cp.MAX_STEPS, 1, seed=50_000,
                                to_env_action=cp.to_env_action)
@@ -159,15 +154,13 @@ def run_cartpole(args, out_dir: Path):
             record(agent, rule, s, {k: v[s] for k, v in m.items()})
         trace_examples[(agent, rule)] = tr.actions[0, 0, :, 0], tr.valid[0, 0]
     print(f"  evaluated in {time.perf_counter() - t0:.1f} s")
-    thresholds = {p: np.asarray(trained[p][1].group_thresholds) for p in trained}
     write_rows(out_dir / "cartpole_runs.csv", rows)
     write_training_curves(out_dir / "cartpole_training.csv", trained)
     plot_action_traces(out_dir / "cartpole_traces.png", trace_examples, "CartPole-v1", window=120)
     plot_switch_counts(out_dir / "cartpole_switches.png", rows, "CartPole-v1")
     return {"task": "cartpole", "rows": rows, "dataset_size": dataset.size,
             "episodes": int(dataset.episode_ids.max()) + 1, "calib_size": data.calib.size,
-            "train_cfg": dataclasses.asdict(train_cfg), "agent_cfg": base,
-            "seconds": {p: trained[p][3] for p in trained}, "thresholds": thresholds,
+            "train_cfg": dataclasses.asdict(train_cfg), "agent_cfg": base, **training_facts(trained),
             "eval_episodes": args.eval_episodes}
 
 
@@ -184,11 +177,6 @@ def run_mujoco_corners(args, out_dir: Path):
         from cac_jax.data import load_dataset
         dataset = load_dataset(args.dataset or f"{env_name}-medium")
     dataset = corners.snap_dataset(dataset)
-    data = split_by_episode(dataset, calib_ratio=0.1 if not args.smoke else 0.34, seed=args.seed)
-    stats = normalization.fit(data.train)
-    data = normalization.normalise(data, stats)
-    print(f"{env_name}: {dataset.size} transitions (train {data.train.size}, calib {data.calib.size}); "
-          f"corner usage {np.round(corners.corner_fraction(dataset), 3)}")
     steps = args.steps or (200 if args.smoke else 100_000)
     train_cfg = TrainConfig(steps=steps, batch_size=32 if args.smoke else 256, calib_every=50,
                             log_every=min(1000, steps) if steps % 1000 == 0 else 50)
@@ -196,9 +184,11 @@ def run_mujoco_corners(args, out_dir: Path):
     base = dict(hidden=(32, 32) if args.smoke else (256, 256), miscoverage=args.alpha, normalize_states=True,
                 q_form="decoupled" if decoupled else "joint",
                 threshold_groups="dim_sign" if decoupled else "corner")
-    presets = {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}
-    obs_dim = data.train.obs_dim
-    trained = train_variants(presets, obs_dim, act_dim, train_cfg, to_device(data), args.seeds)
+    runs = build_variants(presets_with(base), dataset, 0.1 if not args.smoke else 0.34, args.seed)
+    data, stats = runs["csac-bangbang"].data, runs["csac-bangbang"].obs_stats
+    print(f"{env_name}: {dataset.size} transitions (train {data.train.size}, calib {data.calib.size}); "
+          f"corner usage {np.round(corners.corner_fraction(dataset), 3)}")
+    trained = train_variants(runs, train_cfg, args.seeds)
 
     episodes = 2 if args.smoke else args.eval_episodes
     max_steps = 50 if args.smoke else 1000
@@ -207,8 +197,8 @@ def run_mujoco_corners(args, out_dir: Path):
     official = {}
     from cac_jax.evaluate import evaluate_seeds
     for agent, rule in VARIANTS:
-        tools, state, _, _ = trained[agent]
-        params = decision_params(tools, state, rule)
+        tools = trained[agent].tools
+        params = decision_params(tools, trained[agent].state, rule)
         tr = corners.gym_trace_rollout(make_env, gym_act_fn(tools, params, rule, stats), args.seeds,
                                        episodes, max_steps, act_dim, seed=50_000)
         m = trace_metrics(tr)
@@ -230,9 +220,7 @@ def run_mujoco_corners(args, out_dir: Path):
     plot_switch_counts(out_dir / f"{env_name}_switches.png", rows, env_name)
     return {"task": env_name, "rows": rows, "dataset_size": dataset.size, "calib_size": data.calib.size,
             "episodes": int(np.asarray(dataset.episode_ids).max()) + 1,
-            "train_cfg": dataclasses.asdict(train_cfg), "agent_cfg": base,
-            "seconds": {p: trained[p][3] for p in trained},
-            "thresholds": {p: np.asarray(trained[p][1].group_thresholds) for p in trained},
+            "train_cfg": dataclasses.asdict(train_cfg), "agent_cfg": base, **training_facts(trained),
             "eval_episodes": episodes}
 
 
@@ -248,9 +236,21 @@ def write_rows(path: Path, rows):
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
+def presets_with(base: dict) -> dict:
+    """Both presets (without / with the conformal bound) with the task's shared overrides."""
+    return {p: dataclasses.replace(bb.PRESETS[p], **base) for p in ("dqn-bangbang", "csac-bangbang")}
+
+
+def training_facts(trained) -> dict:
+    """Training wall seconds and final Mondrian thresholds per preset, for the task's summary."""
+    return {"seconds": {p: t.seconds for p, t in trained.items()},
+            "thresholds": {p: np.asarray(t.state.group_thresholds) for p, t in trained.items()}}
+
+
 def write_training_curves(path: Path, trained):
     rows = []
-    for preset, (_, _, metrics, _) in trained.items():
+    for preset, t in trained.items():
+        metrics = t.metrics
         num_seeds, num_blocks = np.asarray(metrics["step"]).shape
         for s in range(num_seeds):
             for b in range(num_blocks):

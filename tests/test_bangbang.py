@@ -318,3 +318,33 @@ def test_gym_trace_metrics_per_seed_and_episode():
     assert m["switches"].shape == (2, 1) and float(m["switches"][0, 0]) == 2.0
     assert m["switch_rate"][1, 0] == pytest.approx(2.0 / 3.0)  # 2 switches over 3 steps t >= 1
     assert uses_memory("posthoc-hysteresis") and not uses_memory("lower")
+
+
+def test_driver_runs_are_build_run_runs_with_the_memory_policy():
+    # the driver's presets are assembled by cac_jax.run.build_run (split, state normalisation from
+    # the training split, agent), and tools_of adds the memory policy to that very agent
+    import dataclasses
+
+    from cac_jax.bangbang.variants import build_variants
+    from cac_jax.run import build_run
+    from synthetic import random_dataset
+
+    dataset = random_dataset(num_episodes=20, episode_len=10, obs_dim=4, act_dim=2)
+    dataset = dataset._replace(observations=dataset.observations * 3.0 + 1.0)
+    presets = {p: dataclasses.replace(bb.PRESETS[p], hidden=(8,), normalize_states=True)
+               for p in ("dqn-bangbang", "csac-bangbang")}
+    runs = build_variants(presets, dataset, 0.2, 3)
+    assert sorted(runs) == sorted(presets)
+    for preset, run in runs.items():
+        ref = build_run(preset, presets[preset], dataset, calib_ratio=0.2, split_seed=3)
+        for got, want in zip(jax.tree.leaves((run.data, run.obs_stats)), jax.tree.leaves((ref.data, ref.obs_stats))):
+            np.testing.assert_array_equal(got, want)
+        assert run.agent.name == preset and not np.allclose(run.obs_stats.std, 1.0)  # normalised, as asked
+        tools = bb.tools_of(run.agent)
+        assert tools.agent is run.agent
+        state = run.agent.init(jax.random.PRNGKey(0))
+        params = run.agent.policy_params(state)
+        obs = jnp.asarray(run.data.calib.observations[:5])
+        first = run.agent.policy(params, obs)
+        # keeping the corner it would pick anyway: hysteresis changes nothing
+        np.testing.assert_array_equal(np.asarray(tools.policy_with_memory(params, obs, first)), np.asarray(first))

@@ -457,6 +457,12 @@ def make_tools(config: Optional[BangBangConfig] = None, obs_dim: int = None,
                          parts.corners, parts)
 
 
+def tools_of(agent: Agent) -> BangBangTools:
+    """The BangBangTools of a built bang-bang `agent` (e.g. `cac_jax.run.build_run`'s): the same
+    agent with the functions the contract has no field for, made from its config and dims."""
+    return make_tools(agent.config, agent.obs_dim, agent.act_dim, agent.name)._replace(agent=agent)
+
+
 def make(config: Optional[BangBangConfig] = None, obs_dim: int = None, act_dim: int = None, *,
          train_data=None) -> Agent:
     """The bang-bang corner Q-learner as an `Agent` (see `make_tools` for policy_with_memory);

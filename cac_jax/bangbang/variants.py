@@ -1,17 +1,20 @@
 """The bang-bang experiment's agents and decision rules: every (agent preset, decision rule) pair of
-the result tables, all seeds of a preset trained in one compiled program (vmap over
-`cac_jax.train`), and the stacked [S, ...] policy parameters each rule acts with."""
+the result tables, each preset's run assembled by `cac_jax.run.build_run`, all seeds of a preset
+trained in one compiled program (vmap over `cac_jax.train`), and the stacked [S, ...] policy
+parameters each rule acts with."""
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from cac_jax.agents import bangbang as bb
+from cac_jax.run import build_run
 from cac_jax.train import TrainConfig, make_train, validate_data
-from cac_jax.types import OfflineData
+from cac_jax.types import Dataset, OfflineData
 
 # (agent preset, decision rule) pairs evaluated for every task
 VARIANTS = (("dqn-bangbang", "greedy"), ("dqn-bangbang", "posthoc-lower"),
@@ -52,15 +55,31 @@ def uses_memory(rule: str) -> bool:
     return rule.endswith("hysteresis")
 
 
-def train_variants(task_cfgs: dict, obs_dim: int, act_dim: int, train_cfg: TrainConfig,
-                   data: OfflineData, seeds: int):
-    """Train each preset once; return {preset: (tools, state, metrics, seconds)}."""
+class Trained(NamedTuple):
+    """One preset trained for every seed: its tools (agent + memory policy), agent state [S, ...],
+    training metrics [S, blocks] and wall seconds (compile included)."""
+
+    tools: bb.BangBangTools
+    state: object
+    metrics: dict
+    seconds: float
+
+
+def build_variants(presets: dict, dataset: Dataset, calib_ratio: float, split_seed: int) -> dict:
+    """{preset: BuiltRun}: each preset's run assembled by `cac_jax.run.build_run` (episode split,
+    the state normalisation its config asks for, the agent), like every other run."""
+    return {preset: build_run(preset, cfg, dataset, calib_ratio=calib_ratio, split_seed=split_seed)
+            for preset, cfg in presets.items()}
+
+
+def train_variants(runs: dict, train_cfg: TrainConfig, seeds: int) -> dict:
+    """Train each preset's run (from `build_variants`) once; return {preset: Trained}."""
     out = {}
-    for preset, cfg in task_cfgs.items():
-        tools = bb.make_tools(cfg, obs_dim, act_dim, preset)
-        state, metrics, seconds = train_seeds(tools, train_cfg, data, seeds)
+    for preset, run in runs.items():
+        tools = bb.tools_of(run.agent)
+        state, metrics, seconds = train_seeds(tools, train_cfg, to_device(run.data), seeds)
         print(f"  trained {preset}: {seeds} seeds x {train_cfg.steps} updates in {seconds:.1f} s "
               f"(incl. compile); final td_loss {np.mean(metrics['td_loss'][:, -1]):.4g}, "
               f"thresholds {np.round(np.asarray(state.group_thresholds).mean(0), 4)}")
-        out[preset] = (tools, state, metrics, seconds)
+        out[preset] = Trained(tools, state, metrics, seconds)
     return out
