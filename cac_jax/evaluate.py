@@ -9,6 +9,12 @@ Two backends behind one API:
          observations of all episodes ([N, obs_dim], finished ones padded) so it compiles once.
   "auto": "mjx" on a GPU, "gym" otherwise (MJX with Gymnasium's RK4 models is slow on a CPU).
 
+The episode loops themselves are `mjx_episodes` (one lax.scan) and `gym_episodes` (Gymnasium envs
+in lockstep), optionally recording every step (`Trace`): evaluation here, coverage's Monte Carlo
+returns (`cac_jax.coverage.returns`) and the bang-bang traces (`cac_jax.bangbang.corners`) all roll
+out through them. Dataset generation does not: its rollout (`cac_jax.generation.rollout`) is a
+numpy-only actor whose bytes must be the same on every machine.
+
 A policy is `policy(params, obs [..., obs_dim], key=None) -> action [..., act_dim]` in [-1, 1]
 (deterministic when key is None; see `cac_jax.types.Agent`).
 """
@@ -85,6 +91,105 @@ def _raw_key(key: jax.Array) -> jax.Array:
     return key
 
 
+# --- the episode loops ---------------------------------------------------------------------------
+
+class Trace(NamedTuple):
+    """Every step of N episodes, [N, T, ...] with T = max_steps, when a rollout records them.
+
+    obs: the observation acted on; act: the action as the policy returned it; rew: the reward;
+    next_obs: the observation after the step; term: a true termination (not a time-limit cut);
+    alive: the episode was still running before this step (the step is part of it). Entries where
+    alive is False belong to no episode (finished MJX episodes keep simulating; the Gymnasium loop
+    stops once every episode is over): mask them.
+    """
+
+    obs: Any
+    act: Any
+    rew: Any
+    next_obs: Any
+    term: Any
+    alive: Any
+
+
+def mjx_episodes(env, policy: Policy, params, state, key, max_steps: int, deterministic: bool = True,
+                 record: bool = False):
+    """N episodes of the MJX `env` from its batched state (`state.obs` [N, obs_dim]) for `max_steps`
+    steps in one lax.scan; traceable (callers jit). Reward and length stop accumulating after an
+    episode's first terminal (the physics of finished episodes keeps running, masked out, because
+    under vmap a branch would cost the same). key: split into one key per step, and with
+    `deterministic=False` each step's into one per episode for the policy.
+    Returns (returns [N] f32, lengths [N] i32, Trace or None)."""
+    num_episodes = state.obs.shape[0]
+    step = jax.vmap(env.step)
+
+    def body(carry, step_key):
+        state, returns, lengths, alive = carry
+        if deterministic:
+            action = policy(params, state.obs)
+        else:
+            action = jax.vmap(lambda o, k: policy(params, o, k))(state.obs, jax.random.split(step_key, num_episodes))
+        nxt = step(state, action)
+        # where, not multiply: a finished episode's physics may drift to inf/nan.
+        returns = returns + jnp.where(alive, nxt.reward, 0.0)
+        lengths = lengths + alive.astype(jnp.int32)
+        row = Trace(state.obs, action, nxt.reward, nxt.obs, nxt.done > 0, alive) if record else None
+        alive = alive & (nxt.done == 0)
+        return (nxt, returns, lengths, alive), row
+
+    carry = (state, jnp.zeros((num_episodes,), jnp.float32), jnp.zeros((num_episodes,), jnp.int32),
+             jnp.ones((num_episodes,), bool))
+    (_, returns, lengths, _), rows = jax.lax.scan(body, carry, jax.random.split(key, max_steps))
+    return returns, lengths, (jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rows) if record else None)
+
+
+def gym_episodes(envs, obs, act: Callable, max_steps: int, record: bool = False,
+                 to_env_action: Callable | None = None):
+    """N Gymnasium envs stepped in lockstep until every episode is over, at most `max_steps` steps.
+
+    envs: N envs already reset (closed on return); obs: [N, obs_dim] their first observations.
+    act(t, obs [N, obs_dim] float32, prev) -> actions [N, act_dim]: one call per step on the whole
+    batch (finished rows keep their last observation: one shape, one compile); prev is the previous
+    step's actions (None at t = 0), for policies with memory. An episode ends when its env reports
+    terminated or truncated (its TimeLimit). to_env_action(a [act_dim]) -> what env.step takes.
+    Returns (returns [N] float64 summed step by step, lengths [N] int64, Trace of numpy arrays or None).
+    """
+    num = len(envs)
+    obs = np.array(obs, np.float32)
+    returns, lengths = np.zeros(num, np.float64), np.zeros(num, np.int64)
+    alive = np.ones(num, bool)
+    trace, prev = None, None
+    try:
+        for t in range(max_steps):
+            if not alive.any():
+                break
+            actions = np.asarray(act(t, obs, prev))
+            if record:
+                if trace is None:
+                    trace = Trace(np.zeros((num, max_steps) + obs.shape[1:], np.float32),
+                                  np.zeros((num, max_steps) + actions.shape[1:], actions.dtype),
+                                  np.zeros((num, max_steps), np.float64), np.zeros((num, max_steps) + obs.shape[1:],
+                                                                                   np.float32),
+                                  np.zeros((num, max_steps), bool), np.zeros((num, max_steps), bool))
+                trace.obs[:, t], trace.act[:, t], trace.alive[:, t] = obs, actions, alive
+            for i in np.flatnonzero(alive):
+                o, r, terminated, truncated, _ = envs[i].step(actions[i] if to_env_action is None
+                                                              else to_env_action(actions[i]))
+                obs[i] = o
+                returns[i] += r
+                lengths[i] += 1
+                if record:
+                    trace.rew[i, t], trace.term[i, t] = r, terminated
+                if terminated or truncated:
+                    alive[i] = False
+            if record:
+                trace.next_obs[:, t] = obs
+            prev = actions
+    finally:
+        for env in envs:
+            env.close()
+    return returns, lengths, trace
+
+
 # --- MJX backend ------------------------------------------------------------------------------
 
 def make_mjx_rollout(policy: Policy, env_name: str, num_episodes: int, max_steps: int = 1000,
@@ -92,39 +197,17 @@ def make_mjx_rollout(policy: Policy, env_name: str, num_episodes: int, max_steps
     """An un-jitted `rollout(params, key) -> (returns [N] f32, lengths [N] i32)` on MJX.
 
     All N episodes start from `env.reset` with independent keys split from `key` and run in one
-    vmapped batch for `max_steps` steps; reward and length stop accumulating after an episode's
-    first terminal (the physics of finished episodes keeps running, masked out, because under
-    vmap a branch would cost the same). With `deterministic=False` the policy gets a fresh key
-    per step ([N] keys, one per episode).
+    vmapped batch for `max_steps` steps (`mjx_episodes`). With `deterministic=False` the policy gets
+    a fresh key per step ([N] keys, one per episode).
     """
     _check_args(env_name, num_episodes, max_steps)
     env = make_env(env_name, version=version, backend="mjx", **env_options)
     reset = jax.vmap(env.reset)
-    step = jax.vmap(env.step)
 
     def rollout(params, key):
         reset_key, policy_key = jax.random.split(_raw_key(key))
         state = reset(jax.random.split(reset_key, num_episodes))
-        zeros = jnp.zeros((num_episodes,), jnp.float32)
-
-        def body(carry, step_key):
-            state, returns, lengths, alive = carry
-            if deterministic:
-                action = policy(params, state.obs)
-            else:
-                action = jax.vmap(lambda o, k: policy(params, o, k))(
-                    state.obs, jax.random.split(step_key, num_episodes))
-            state = step(state, action)
-            # where, not multiply: a finished episode's physics may drift to inf/nan.
-            returns = returns + jnp.where(alive, state.reward, 0.0)
-            lengths = lengths + alive.astype(jnp.int32)
-            alive = alive & (state.done == 0)
-            return (state, returns, lengths, alive), None
-
-        carry = (state, zeros, jnp.zeros((num_episodes,), jnp.int32),
-                 jnp.ones((num_episodes,), bool))
-        (_, returns, lengths, _), _ = jax.lax.scan(body, carry,
-                                                   jax.random.split(policy_key, max_steps))
+        returns, lengths, _ = mjx_episodes(env, policy, params, state, policy_key, max_steps, deterministic)
         return returns, lengths
 
     return rollout
@@ -184,28 +267,12 @@ def _gym_rollout(policy, params, env_name, num_episodes, max_steps, key, version
     reset_key, policy_key = jax.random.split(_raw_key(key))
     seeds = np.asarray(jax.random.randint(reset_key, (num_episodes,), 0, 2**31 - 1))
     obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]).astype(np.float32)
-    act = _jitted_policy(policy, deterministic)
-    returns = np.zeros(num_episodes, np.float64)
-    lengths = np.zeros(num_episodes, np.int64)
-    alive = np.ones(num_episodes, bool)
-    for t in range(max_steps):
-        if not alive.any():
-            break
-        # The whole [N, obs_dim] batch every step (finished rows keep their last obs): one shape,
-        # one compile, instead of one per number of live episodes.
-        if deterministic:
-            actions = np.asarray(act(params, obs))
-        else:
-            actions = np.asarray(act(params, obs, jax.random.fold_in(policy_key, t)))
-        for i in np.flatnonzero(alive):
-            o, r, terminated, truncated, _ = envs[i].step(actions[i])
-            obs[i] = o
-            returns[i] += r
-            lengths[i] += 1
-            if terminated or truncated:
-                alive[i] = False
-    for env in envs:
-        env.close()
+    jitted = _jitted_policy(policy, deterministic)
+    if deterministic:
+        act = lambda t, o, prev: jitted(params, o)
+    else:
+        act = lambda t, o, prev: jitted(params, o, jax.random.fold_in(policy_key, t))
+    returns, lengths, _ = gym_episodes(envs, obs, act, max_steps)
     return returns, lengths
 
 

@@ -6,9 +6,10 @@ that record action traces (for the switching metrics).
   bang-bang datasets; rewards and transitions are kept as recorded (they were produced by the
   continuous actions, so the snapped dataset is an approximation, and the evaluation below measures
   what the corner policy really earns).
-* `gym_trace_rollout(...)`: S x N Gymnasium envs stepped in lockstep, one batched policy call per
-  step, optional memory (the previous action) for `policy_with_memory`; returns the action trace,
-  rewards and the taken-step mask for every episode.
+* `gym_trace_rollout(...)`: S x N Gymnasium envs stepped in lockstep (`cac_jax.evaluate.gym_episodes`,
+  the evaluation's own loop), one batched policy call per step, optional memory (the previous
+  action) for `policy_with_memory`; returns the action trace, rewards and the taken-step mask for
+  every episode.
 """
 from __future__ import annotations
 
@@ -56,34 +57,23 @@ def gym_trace_rollout(make_env: Callable, act: Callable, num_seeds: int, num_epi
     to_env_action(a [d]) -> what env.step takes (e.g. an int for a discrete env).
     Finished episodes keep their last observation and are not stepped again.
     """
-    envs = [[make_env() for _ in range(num_episodes)] for _ in range(num_seeds)]
-    first_obs = [[e.reset(seed=seed + j)[0] for j, e in enumerate(row)] for row in envs]
-    obs = np.asarray(first_obs, np.float32)  # [S, N, O]
+    from cac_jax.evaluate import gym_episodes
+
     shape = (num_seeds, num_episodes)
-    actions = np.zeros(shape + (max_steps, act_dim), np.float32)
-    rewards = np.zeros(shape + (max_steps,), np.float32)
-    valid = np.zeros(shape + (max_steps,), bool)
-    observations = np.zeros(shape + (max_steps, obs.shape[-1]), np.float32) if record_obs else None
-    alive = np.ones(shape, bool)
-    prev = np.zeros(shape + (act_dim,), np.float32)
-    for t in range(max_steps):
-        if not alive.any():
-            break
-        a = np.asarray(act(obs, prev, t == 0), np.float32).reshape(shape + (act_dim,))
-        for s, n in zip(*np.nonzero(alive)):
-            if record_obs:
-                observations[s, n, t] = obs[s, n]
-            o, r, terminated, truncated, _ = envs[s][n].step(to_env_action(a[s, n]))
-            obs[s, n] = o
-            actions[s, n, t] = a[s, n]
-            rewards[s, n, t] = r
-            valid[s, n, t] = True
-            if terminated or truncated:
-                alive[s, n] = False
-        prev = a
-    for row in envs:
-        for e in row:
-            e.close()
+    envs = [make_env() for _ in range(num_seeds) for _ in range(num_episodes)]  # seed-major rows
+    obs = np.asarray([e.reset(seed=seed + k % num_episodes)[0] for k, e in enumerate(envs)], np.float32)
+
+    def flat_act(t, obs, prev):
+        prev = np.zeros(shape + (act_dim,), np.float32) if prev is None else prev.reshape(shape + (act_dim,))
+        a = act(obs.reshape(shape + obs.shape[1:]), prev, t == 0)
+        return np.asarray(a, np.float32).reshape((-1, act_dim))
+
+    _, _, tr = gym_episodes(envs, obs, flat_act, max_steps, record=True, to_env_action=to_env_action)
+    unflat = lambda x: x.reshape(shape + x.shape[1:])
+    valid = unflat(tr.alive)
+    actions = np.where(valid[..., None], unflat(tr.act), 0.0).astype(np.float32)
+    rewards = unflat(tr.rew).astype(np.float32)
+    observations = np.where(valid[..., None], unflat(tr.obs), 0.0).astype(np.float32) if record_obs else None
     return Traces(actions, rewards, valid, rewards.sum(-1), valid.sum(-1), observations)
 
 

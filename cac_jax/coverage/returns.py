@@ -6,6 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cac_jax import normalization
+
 
 def discounted_returns(rewards, alive, gamma: float):
     """G_t = sum_{u >= t} gamma^(u-t) r_u over the alive steps. rewards, alive: [E, T] -> [E, T]."""
@@ -22,8 +24,12 @@ def rollouts_gym(env_name: str, policy, params, stats_, num_episodes: int, max_s
                  starts=None, stochastic: bool = False):
     """Roll the policy out in Gymnasium (CPU). starts: optional (qpos [E, nq], qvel [E, nv]) to
     restart the simulator at (Gymnasium's set_state), else env.reset. Returns dict of [E, T(, .)]
-    arrays: obs, act, rew, next_obs, term, alive (raw, unnormalised observations)."""
+    arrays: obs, act, rew, next_obs, term, alive (`cac_jax.evaluate.Trace`; raw, unnormalised
+    observations; entries where alive is False belong to no episode)."""
     from cac_jax.envs import make_gym_env
+    from cac_jax.evaluate import gym_episodes
+
+    # one step more than the rollout: its time limit never cuts an episode, so every end is a terminal
     envs = [make_gym_env(env_name, max_episode_steps=max_steps + 1) for _ in range(num_episodes)]
     obs = []
     for i, env in enumerate(envs):
@@ -32,35 +38,26 @@ def rollouts_gym(env_name: str, policy, params, stats_, num_episodes: int, max_s
             env.unwrapped.set_state(np.asarray(starts[0][i], np.float64), np.asarray(starts[1][i], np.float64))
             o = env.unwrapped._get_obs()
         obs.append(o)
-    obs = np.asarray(obs, np.float32)
-    act_fn = jax.jit(lambda p, o, k: policy(p, (o - stats_.mean) / stats_.std, k if stochastic else None))
-    e, od = obs.shape
-    out = {k: [] for k in ("obs", "act", "rew", "next_obs", "term", "alive")}
-    alive = np.ones(e, bool)
-    key = jax.random.PRNGKey(seed)
-    for t in range(max_steps):  # CPU simulator loop (C MuJoCo); the policy is one jitted call per step
-        key, step_key = jax.random.split(key)
-        act = np.asarray(act_fn(params, jnp.asarray(obs), step_key))
-        nxt, rew, term = obs.copy(), np.zeros(e), np.zeros(e, bool)
-        for i, env in enumerate(envs):
-            if alive[i]:
-                o, r, te, _, _ = env.step(act[i])
-                nxt[i], rew[i], term[i] = o, r, te
-        for k, v in zip(out, (obs, act, rew, nxt, term, alive.copy())):
-            out[k].append(v)
-        alive = alive & ~term
-        obs = nxt
-    for env in envs:
-        env.close()
-    return {k: np.stack(v, axis=1) for k, v in out.items()}
+    act_fn = jax.jit(normalization.wrap_policy(policy, stats_))
+    keys = [jax.random.PRNGKey(seed)]
+
+    def act(t, obs, prev):
+        keys[0], step_key = jax.random.split(keys[0])
+        return act_fn(params, jnp.asarray(obs), step_key if stochastic else None)
+
+    _, _, trace = gym_episodes(envs, np.asarray(obs, np.float32), act, max_steps, record=True)
+    return trace._asdict()
 
 
 def rollouts_mjx(env_name: str, policy, params, stats_, num_episodes: int, max_steps: int, seed: int,
                  starts=None, stochastic: bool = False):
     """The same as `rollouts_gym` with the MJX env: all episodes vmapped, one lax.scan (GPU)."""
     from cac_jax.envs import make_env
+    from cac_jax.evaluate import mjx_episodes
+
     env = make_env(env_name, backend="mjx")
-    mean, std = jnp.asarray(stats_.mean), jnp.asarray(stats_.std)
+    normalised = normalization.wrap_policy(policy, normalization.ObsStats(jnp.asarray(stats_.mean),
+                                                                          jnp.asarray(stats_.std)))
 
     @jax.jit
     def run(params, key, qpos, qvel):
@@ -69,22 +66,8 @@ def rollouts_mjx(env_name: str, policy, params, stats_, num_episodes: int, max_s
             state = jax.vmap(env.reset)(jax.random.split(reset_key, num_episodes))
         else:
             state = jax.vmap(env.reset_to)(qpos, qvel)
-
-        def body(carry, step_key):
-            state, alive = carry
-            norm = (state.obs - mean) / std
-            if stochastic:
-                act = jax.vmap(lambda o, k: policy(params, o, k))(norm, jax.random.split(step_key, num_episodes))
-            else:
-                act = policy(params, norm)
-            nxt = jax.vmap(env.step)(state, act)
-            term = nxt.done > 0
-            row = dict(obs=state.obs, act=act, rew=nxt.reward, next_obs=nxt.obs, term=term, alive=alive)
-            return (nxt, alive & ~term), row
-
-        _, rows = jax.lax.scan(body, (state, jnp.ones(num_episodes, bool)), jax.random.split(policy_key, max_steps))
-        return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), rows)
+        return mjx_episodes(env, normalised, params, state, policy_key, max_steps, not stochastic, record=True)[2]
 
     qpos = jnp.zeros((num_episodes, env.mj_model.nq)) if starts is None else jnp.asarray(starts[0])
     qvel = jnp.zeros((num_episodes, env.mj_model.nv)) if starts is None else jnp.asarray(starts[1])
-    return {k: np.asarray(v) for k, v in run(params, jax.random.PRNGKey(seed), qpos, qvel).items()}
+    return {k: np.asarray(v) for k, v in run(params, jax.random.PRNGKey(seed), qpos, qvel)._asdict().items()}

@@ -4,7 +4,9 @@ A policy file holds the actor's flax parameters (msgpack) with a JSON side-car (
 evaluated return, sha256 of the parameters). `rollout_gym` rolls a committed actor out in
 Gymnasium with the exact numpy float64 actor of `cac_jax.generation.rollout` (the same bytes on
 every machine and for any number of worker processes: the backend of every committed card);
-`rollout_mjx` (GPU) is deterministic for a seed on one machine only and gives other bytes.
+`rollout_mjx` (GPU) is deterministic for a seed on one machine only and gives other bytes. Both
+record continuous auto-reset streams, not evaluation episodes, so neither uses evaluate's episode
+loops (`cac_jax.evaluate.gym_episodes` / `mjx_episodes`).
 """
 from __future__ import annotations
 

@@ -31,6 +31,11 @@ the float32 action only if it straddles a float32 rounding boundary (about 1 in 
 
 This module imports numpy and Gymnasium only (no JAX), so worker processes start quickly and never
 touch an accelerator.
+
+It is deliberately not the rollout core that evaluation, coverage's Monte Carlo returns and the
+bang-bang traces share (`cac_jax.evaluate.gym_episodes` / `mjx_episodes`): that one acts with the
+JAX policy, whose float32 products may differ in the last bit between machines, and a dataset's
+bytes must be the same on every machine (the content hash on its card).
 """
 from __future__ import annotations
 
