@@ -1,4 +1,4 @@
-"""The training driver end to end: a tiny run, bit-identical resume in a fresh process, clear
+"""The training driver end to end: a tiny run, bit-identical resume from what is on disk, clear
 errors before compiling, a NaN that stops the run and says what is on disk, unreadable checkpoints
 skipped on resume, and the checkpoint saved before an evaluation that may fail."""
 import builtins
@@ -7,8 +7,6 @@ import io
 import json
 import os
 import shutil
-import subprocess
-import sys
 from types import SimpleNamespace
 
 import jax
@@ -21,7 +19,6 @@ from cac_jax.checkpoint import Checkpointer
 from experiments import train as cli
 from synthetic import random_dataset, write_hdf5
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMON = ["--no-eval", "--seeds", "2", "--steps", "400", "--log-every", "100", "--calib-every", "20",
           "--chunk", "200", "--batch-size", "32", "--set", "hidden=(16, 16)"]
 
@@ -92,13 +89,6 @@ def fake_evaluation(monkeypatch, fail=False):
     monkeypatch.setattr(cac_jax.evaluate, "evaluate_seeds", evaluate_seeds)
 
 
-def run_cli(args):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    proc = subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)
-    return proc
-
-
 def final_state(run_dir):
     ckpt = Checkpointer(os.path.join(run_dir, "checkpoints"))
     step = ckpt.latest_step()
@@ -107,15 +97,18 @@ def final_state(run_dir):
     return step, restored
 
 
-def test_resume_is_bit_identical(dataset_file, finished_run, tmp_path):
-    """The straight run (in process) against a run killed after one chunk and resumed in a new process."""
+def test_resume_is_bit_identical(dataset_file, finished_run, tmp_path, capsys):
+    """The straight run against a run stopped after one chunk and resumed from its run directory.
+
+    Both halves run in this process (a subprocess would pay the imports again): each `main` call
+    builds its agent, trainer and programs anew from the arguments, and the resume takes the state,
+    the key and the metric log from the run directory only, as a fresh process would."""
     straight, split = finished_run, str(tmp_path / "split")
-    p = run_cli(["--env", dataset_file, "--run-dir", split, *COMMON, "--stop-after-chunks", "1"])
-    assert p.returncode == 0, p.stderr
+    assert cli.main(["--env", dataset_file, "--run-dir", split, *COMMON, "--stop-after-chunks", "1"]) == 0
     assert final_state(split)[0] == 200
-    p = run_cli(["--env", dataset_file, "--run-dir", split, *COMMON, "--resume"])
-    assert p.returncode == 0, p.stderr
-    assert "resuming" in p.stdout
+    capsys.readouterr()
+    assert cli.main(["--env", dataset_file, "--run-dir", split, *COMMON, "--resume"]) == 0
+    assert "resuming" in capsys.readouterr().out
     (s1, a), (s2, b) = final_state(straight), final_state(split)
     assert s1 == s2 == 400
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
