@@ -1,7 +1,9 @@
 """MJX envs against Gymnasium (C MuJoCo): one-step parity, termination, reset noise, Brax wrappers.
 
-Compiling an MJX step of Gymnasium's RK4 models takes ~20 s on a 2-core CPU, so each env's step
-is compiled once (module-scoped fixture) and applied to all its test states in one vmapped call.
+Compiling an MJX step of Gymnasium's RK4 models takes minutes on a 2-core CPU, so each env's step
+is compiled once (module-scoped fixture) and applied to all its test states in one vmapped call. The
+MJX programs are compiled for speed (xla_cpu.py): at the suite's default level 0 one vmapped step
+runs for half a minute.
 """
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ from mujoco import mjx
 
 from cac_jax.envs import (ENV_NAMES, REF_SCORES, env_name_from_dataset, gym_id, make_env,
                           make_gym_env)
+from xla_cpu import jit_long_running
 
 # Parity tolerance, elementwise: |mjx - gym| <= ATOL + RTOL * |gym|. float32 MJX against float64
 # C MuJoCo through 4-5 integrator sub-steps with contacts. Measured worst cases (default caps):
@@ -77,7 +80,7 @@ def parity(request):
         start = env.reset_to(q, v)
         return start, env.step(start, a)
 
-    start, state = jax.jit(jax.vmap(reset_and_step))(
+    start, state = jit_long_running(jax.vmap(reset_and_step))(
         jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32), actions)
     return dict(name=name, env=env, qpos=qpos, qvel=qvel, gym_obs=gym_obs,
                 gym_reward=gym_reward, gym_term=gym_term, start=jax.device_get(start),
@@ -239,7 +242,7 @@ def _random_action_rollout(env_name, batch, num_steps, key, extra):
     extra(state)) per step), on the host."""
     env = AutoResetWrapper(EpisodeWrapper(VmapWrapper(make_env(env_name)), 1000, 1))
 
-    @jax.jit
+    @jit_long_running
     def run(key):
         state = env.reset(jax.random.split(key, batch))
 
@@ -256,6 +259,7 @@ def _random_action_rollout(env_name, batch, num_steps, key, extra):
     return jax.device_get(run(key))
 
 
+@pytest.mark.xdist_group("test_envs.py-halfcheetah")  # with the cheetah's parity (conftest.py)
 def test_brax_wrappers_truncate_at_1000_and_autoreset():
     """VmapWrapper + EpisodeWrapper(1000) + AutoResetWrapper on the (never terminating) cheetah:
     every episode is cut at exactly step 1000 with truncation=1, then starts again from its
@@ -274,6 +278,7 @@ def test_brax_wrappers_truncate_at_1000_and_autoreset():
     assert np.all(np.isfinite(obs))
 
 
+@pytest.mark.xdist_group("test_envs.py-hopper")
 def test_brax_wrappers_terminate_and_autoreset():
     """With the hopper under random actions episodes terminate (done=1, truncation=0) and the
     auto-reset puts the first state back on the terminal step."""

@@ -1,7 +1,7 @@
 """Evaluation: scores, both backends on policies with known behaviour, the seed axis, caching.
 
 Every MJX test uses the same (policy, env, N, max_steps, options), so the solo rollout is
-compiled once for the module and the seed-vmapped one once more.
+compiled once for the module and the seed-vmapped one once more, both for speed (xla_cpu.py).
 """
 from __future__ import annotations
 
@@ -12,10 +12,21 @@ import pytest
 
 from cac_jax import evaluate as ev
 from cac_jax.envs import REF_SCORES, normalized_score
+from xla_cpu import JaxWithLongRunningJit
 
 ENV, N, MAX_STEPS = "hopper", 2, 100
 OBS_DIM, ACT_DIM = 11, 3
 NO_NOISE = {"reset_noise_scale": 0.0}  # both backends start exactly at qpos0, qvel 0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def rollouts_compiled_for_speed():
+    """evaluate compiles its rollouts itself; at the suite's level 0 (conftest.py) one 100-step MJX
+    rollout runs for a minute or more, at xla_cpu.LONG_RUNNING for about a second."""
+    patch = pytest.MonkeyPatch()
+    patch.setattr(ev, "jax", JaxWithLongRunningJit())
+    yield
+    patch.undo()
 
 
 def linear_policy(params, obs, key=None):
