@@ -1,8 +1,9 @@
 """Baselines (SAC, CQL, IQL, TD3+BC): golden losses, gradient isolation, vmap == solo, a known-answer bandit.
 
 Unit tests run the update functions eagerly on tiny inputs (no whole-update compile); the bandit tests
-compile one jit(vmap(train)) program per algorithm (4 seeds, cached), the vmap test one short run.
-Measured: ~2 min of CPU time (user) for the file; 4 min wall on 2 cores shared with other jobs.
+compile one jit(vmap(train)) program per algorithm (4 seeds, cached, at XLA level 1: tests/xla_cpu.py),
+the vmap test one short run. Measured: 5 min wall on 2 cores shared with other jobs (10.5 min with the
+bandits at the suite's level 0, CQL's alone 4.8 min of it).
 """
 import dataclasses
 import functools
@@ -17,6 +18,7 @@ from cac_jax import agents, networks, train
 from cac_jax.agents import common, cql, iql, sac, td3bc
 from cac_jax.agents.common import TrainState
 from cac_jax.types import Dataset, OfflineData, Transition
+from xla_cpu import jit_long_running
 
 OBS, ACT, B = 4, 2, 16
 TINY = (8, 8)
@@ -431,10 +433,11 @@ def bandit_agent(name):
 
 @functools.lru_cache(maxsize=None)
 def bandit_runs(name):
-    """All SEEDS runs of one algorithm as one compiled program, jit(vmap(train)), shared by the tests."""
+    """All SEEDS runs of one algorithm as one compiled program, jit(vmap(train)), shared by the tests.
+    3000 updates run long enough that the program is compiled for speed (xla_cpu.py)."""
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(SEEDS)])
     train_fn = train.make_train(bandit_agent(name), BANDIT_TRAIN)
-    return jax.jit(jax.vmap(train_fn, in_axes=(0, None)))(keys, bandit_data())
+    return jit_long_running(jax.vmap(train_fn, in_axes=(0, None)))(keys, bandit_data())
 
 
 def bandit_actions(name):
