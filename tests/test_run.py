@@ -11,8 +11,10 @@ from cac_jax.checkpoint import Checkpointer
 from experiments import train as cli
 from synthetic import random_dataset, write_hdf5
 
-TINY = ["--no-eval", "--seeds", "2", "--steps", "100", "--log-every", "50", "--calib-every", "25",
-        "--chunk", "100", "--batch-size", "32", "--set", "hidden=16,16"]
+# test_cli.py's COMMON settings and data, one chunk of it: the csac run's two programs are the same
+# as there, so within one suite run they come from the persistent compilation cache.
+TINY = ["--no-eval", "--seeds", "2", "--steps", "200", "--log-every", "100", "--calib-every", "20",
+        "--chunk", "200", "--batch-size", "32", "--set", "hidden=(16, 16)"]
 
 
 @pytest.fixture(scope="module")
@@ -41,9 +43,9 @@ def test_build_run_normalises_with_training_statistics_and_scales_rewards():
 def test_reload_restores_the_trained_state_and_the_same_data(toy):
     data_file, dirs = toy
     reloaded = run_lib.reload_run(dirs["csac"])
-    assert reloaded.step == 100
+    assert reloaded.step == 200
     ckpt = Checkpointer(os.path.join(dirs["csac"], "checkpoints"))
-    raw = ckpt._manager.restore(100)
+    raw = ckpt._manager.restore(200)
     ckpt.close()
     # the raw restore is a nested dict: match leaves by their path names, not by order
     def by_path(tree):
