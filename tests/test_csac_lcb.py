@@ -13,6 +13,7 @@ from cac_jax import agents, conformal, networks, sharding
 from cac_jax.agents import csac_lcb
 from cac_jax.train import TrainConfig, make_trainer
 from synthetic import random_dataset, split
+from xla_cpu import jit_long_running
 
 TINY = dict(hidden=(16, 16), critic_hidden=(16, 16), num_critics=3, calib_batch=None)
 
@@ -199,7 +200,7 @@ def test_randomised_prior_is_fixed_added_and_spreads_off_the_data():
         def loss_fn(p):
             return jnp.mean(net.apply(p, obs, obs) ** 2), {}
 
-        @jax.jit
+        @jit_long_running  # 1500 updates: compiled for speed (xla_cpu.py)
         def steps(state):
             return jax.lax.fori_loop(
                 0, 1500, lambda _, st: csac_lcb.common.gradient_step(opt, st, loss_fn)[0], state)
