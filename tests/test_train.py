@@ -92,11 +92,12 @@ def test_config_validation_names_the_field(data):
 
 
 def test_unrolled_inner_loop_gives_the_same_run(data):
-    """`unroll` is a speed knob: 5 updates per loop iteration must reproduce the rolled run."""
+    """`unroll` is a speed knob: 2 updates per loop iteration must reproduce the rolled run (the rolled
+    program is test_vmapped_seed_equals_solo_run's solo one; each unrolled update adds to the compile)."""
     agent = csac.make(CFG, 11, 3)
     key = jax.random.PRNGKey(3)
     rolled_state, rolled = jax.jit(make_train(agent, TRAIN))(key, data)
-    unrolled_state, unrolled = jax.jit(make_train(agent, dataclasses.replace(TRAIN, unroll=5)))(key, data)
+    unrolled_state, unrolled = jax.jit(make_train(agent, dataclasses.replace(TRAIN, unroll=2)))(key, data)
     for a, b in zip(jax.tree.leaves(rolled_state), jax.tree.leaves(unrolled_state)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(np.asarray(rolled["q_alpha"]), np.asarray(unrolled["q_alpha"]), rtol=1e-4)
