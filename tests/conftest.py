@@ -16,3 +16,52 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), f"cac_jax-test-xla-cache-{os.getuid()}"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 sys.path.insert(0, os.path.dirname(__file__))
+
+
+
+
+# --- scheduling over pytest-xdist workers (`-n 2`, pyproject.toml) ------------------------------
+# Nearly all of the suite's time is single-threaded XLA compilation, so two workers use both cores
+# of the CI machine. Each test file is one group, run by one worker (which computes its module
+# fixtures once), except test_envs.py: one group per environment, as each costs MJX compiles of its
+# own. Groups start slowest first (measured with --durations) so that the workers finish together;
+# files not listed follow in collection order. (xdist's own --dist loadgroup cannot be used: with
+# pytest 9 its group suffix no longer reaches the node ids.)
+SLOWEST_FIRST = ("test_evaluate.py", "test_envs.py-hopper", "test_baselines.py", "test_envs.py-halfcheetah",
+                 "test_csac_lcb.py", "test_sharding.py", "test_groups.py", "test_sweep.py", "test_envs.py-walker2d",
+                 "test_csac.py", "test_cli.py", "test_run.py", "test_bangbang.py", "test_train.py",
+                 "test_generate.py", "test_coverage.py", "test_reliability.py", "test_readme.py")
+ENVS = ("halfcheetah", "hopper", "walker2d")
+ENV_OF_TEST = {"test_brax_wrappers_terminate_and_autoreset": "hopper",
+               "test_brax_wrappers_truncate_at_1000_and_autoreset": "halfcheetah"}
+
+
+def group_of(nodeid: str) -> str:
+    """'tests/test_x.py::test_y[z]' -> 'test_x.py'; test_envs.py tests -> 'test_envs.py-<env>' for
+    the env in their parameters (or ENV_OF_TEST), if any."""
+    path, _, name = nodeid.partition("::")
+    group = os.path.basename(path)
+    if group == "test_envs.py":
+        function, _, params = name.partition("[")
+        env = ENV_OF_TEST.get(function) or next((e for e in ENVS if e in params), None)
+        if env:
+            group = f"{group}-{env}"
+    return group
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(group_of(item.nodeid), len(rank)))  # stable: file order inside
+
+
+def pytest_xdist_make_scheduler(config, log):
+    from xdist.scheduler import LoadScopeScheduling
+
+    class GroupScheduling(LoadScopeScheduling):
+        """xdist's load-by-scope scheduler with `group_of` as the scope, in collection order."""
+
+        def _split_scope(self, nodeid):
+            return group_of(nodeid)
+
+    config.option.loadscopereorder = False  # keep the slowest-first order of the collection
+    return GroupScheduling(config, log)
