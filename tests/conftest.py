@@ -18,8 +18,6 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 sys.path.insert(0, os.path.dirname(__file__))
 
 
-
-
 # --- scheduling over pytest-xdist workers (`-n 2`, pyproject.toml) ------------------------------
 # Nearly all of the suite's time is single-threaded XLA compilation, so two workers use both cores
 # of the CI machine. Each test file is one group, run by one worker (which computes its module
