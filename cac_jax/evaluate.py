@@ -1,9 +1,10 @@
 """Policy evaluation: undiscounted episode returns, lengths and D4RL-normalized scores.
 
 Two backends behind one API:
-  "mjx": every episode in one vmapped batch, one `lax.scan` over `max_steps` env steps, jitted
-         once per (policy, env, version, num_episodes, max_steps, options) and cached, with the
-         policy parameters passed as an argument (new params during training do not retrace).
+  "mjx": every episode in one vmapped batch, one `lax.scan` over `max_steps` env steps, vmapped
+         over a seed axis of policy parameters (solo evaluation is one seed), jitted once per
+         (policy, env, version, num_episodes, max_steps, options) and cached, with the policy
+         parameters passed as an argument (new params during training do not retrace).
          An episode stops accumulating reward and length at its first terminal step.
   "gym": a CPU loop over Gymnasium envs (C MuJoCo), one jitted policy call per step on the
          observations of all episodes ([N, obs_dim], finished ones padded) so it compiles once.
@@ -213,7 +214,7 @@ def make_mjx_rollout(policy: Policy, env_name: str, num_episodes: int, max_steps
     return rollout
 
 
-# Compiled rollouts by (policy, env, version, N, max_steps, deterministic, options, seeded).
+# Compiled rollouts by (policy, env, version, N, max_steps, deterministic, options, compiler options).
 # Bounded, oldest out first: callers that wrap their policy in a fresh closure per call would
 # otherwise keep every compiled program alive.
 _MJX_CACHE: dict = {}
@@ -228,16 +229,20 @@ def _remember(cache: dict, key, value):
 
 
 def _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version, deterministic,
-                          env_options, seed_axis: str | None):
-    """The cached jitted rollout; seed_axis None (solo) or "seeds" (vmap over params and keys)."""
+                          env_options, compiler_options=None):
+    """The cached jitted rollout of S seeds: vmap over (params [S, ...], keys [S, 2]).
+
+    Solo evaluation is the S = 1 case, so there is one kind of MJX program (S is part of its shape).
+    compiler_options: XLA options for this program (jax.jit's), e.g. a CPU optimisation level.
+    """
+    compiler_options = dict(compiler_options or {})
     cache_key = (policy, env_name, version, int(num_episodes), int(max_steps), bool(deterministic),
-                 tuple(sorted(env_options.items())), seed_axis)
+                 tuple(sorted(env_options.items())), tuple(sorted(compiler_options.items())))
     if cache_key not in _MJX_CACHE:
         rollout = make_mjx_rollout(policy, env_name, num_episodes, max_steps, version,
                                    deterministic, **env_options)
-        if seed_axis == "seeds":
-            rollout = jax.vmap(rollout)
-        return _remember(_MJX_CACHE, cache_key, jax.jit(rollout))
+        jitted = jax.jit(jax.vmap(rollout), compiler_options=compiler_options or None)
+        return _remember(_MJX_CACHE, cache_key, jitted)
     return _MJX_CACHE[cache_key]
 
 
@@ -280,7 +285,8 @@ def _gym_rollout(policy, params, env_name, num_episodes, max_steps, key, version
 
 def evaluate(policy: Policy, params, env_name: str, num_episodes: int, key: jax.Array,
              backend: str = "auto", max_steps: int = 1000, version: str = "v5",
-             deterministic: bool = True, env_options: dict | None = None) -> EvalResult:
+             deterministic: bool = True, env_options: dict | None = None,
+             compiler_options: dict | None = None) -> EvalResult:
     """Evaluate one policy over `num_episodes` episodes of at most `max_steps` steps.
 
     policy: `policy(params, obs [..., obs_dim], key=None) -> action [..., act_dim]`; keep passing
@@ -292,37 +298,36 @@ def evaluate(policy: Policy, params, env_name: str, num_episodes: int, key: jax.
     backend: "auto" (mjx on GPU, else gym), "mjx" or "gym".
     env_options: Gymnasium-style constructor keywords for both backends (e.g.
       {"reset_noise_scale": 0.0}); "solver_iterations"/"ls_iterations" only affect MJX.
+    compiler_options: XLA options for the MJX program (`jax.jit`'s), e.g.
+      {"xla_backend_optimization_level": 1}; ignored by the gym backend.
 
-    Returns an `EvalResult` with [N] returns and lengths and float summaries.
+    It is `evaluate_seeds` of a one-seed stack (the same code and, on MJX, the same kind of
+    program). Returns an `EvalResult` with [N] returns and lengths and float summaries.
     """
     _check_args(env_name, num_episodes, max_steps)
-    env_options = dict(env_options or {})
-    backend = resolve_backend(backend)
-    if backend == "mjx":
-        rollout = _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version,
-                                        deterministic, env_options, seed_axis=None)
-        returns, lengths = jax.device_get(rollout(params, key))
-    else:
-        returns, lengths = _gym_rollout(policy, params, env_name, num_episodes, max_steps, key,
-                                        version, deterministic, env_options)
-    return _summarize(env_name, returns, lengths)
+    one_seed = jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], params)
+    returns, lengths = _seed_rollouts(policy, one_seed, 1, _raw_key(key)[None], env_name, num_episodes,
+                                      backend, max_steps, version, deterministic, env_options,
+                                      compiler_options)
+    return _summarize(env_name, returns[0], lengths[0])
 
 
 def evaluate_seeds(policy: Policy, params, env_name: str, num_episodes: int, key: jax.Array,
                    backend: str = "auto", max_steps: int = 1000, version: str = "v5",
-                   deterministic: bool = True, env_options: dict | None = None) -> EvalResult:
+                   deterministic: bool = True, env_options: dict | None = None,
+                   compiler_options: dict | None = None) -> EvalResult:
     """Evaluate S independently trained policies (a vmapped run's params) in one call.
 
     params: a pytree whose leaves all have a leading seed axis [S, ...].
     key: one key (every seed is evaluated from the same N start states, so differences between
       seeds are differences between policies) or S keys [S] / [S, 2] (one per seed).
     Seed i's results equal `evaluate(policy, params_i, ..., key or key[i])`.
+    compiler_options: as for `evaluate`.
 
     Returns an `EvalResult` with [S, N] returns and lengths and [S] summaries. On MJX it is one
     compiled call for all S x N episodes; on gym a loop over seeds.
     """
     _check_args(env_name, num_episodes, max_steps)
-    env_options = dict(env_options or {})
     leaves = jax.tree_util.tree_leaves(params)
     if not leaves:
         raise ValueError("params has no arrays; evaluate_seeds needs a leading seed axis")
@@ -336,15 +341,20 @@ def evaluate_seeds(policy: Policy, params, env_name: str, num_episodes: int, key
         raise ValueError(f"got {raw.shape[0]} keys for {num_seeds} seeds")
     # A shared key is broadcast to one per seed, so both cases are the same compiled program.
     seed_keys = raw if per_seed_keys else jnp.broadcast_to(raw, (num_seeds,) + raw.shape)
-    backend = resolve_backend(backend)
-    if backend == "mjx":
-        rollout = _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version,
-                                        deterministic, env_options, seed_axis="seeds")
-        returns, lengths = jax.device_get(rollout(params, seed_keys))
-    else:
-        results = [_gym_rollout(policy, jax.tree_util.tree_map(lambda x: x[i], params), env_name,
-                                num_episodes, max_steps, seed_keys[i], version, deterministic,
-                                env_options)
-                   for i in range(num_seeds)]
-        returns, lengths = np.stack([r for r, _ in results]), np.stack([n for _, n in results])
+    returns, lengths = _seed_rollouts(policy, params, num_seeds, seed_keys, env_name, num_episodes, backend,
+                                      max_steps, version, deterministic, env_options, compiler_options)
     return _summarize(env_name, returns, lengths)
+
+
+def _seed_rollouts(policy, params, num_seeds, seed_keys, env_name, num_episodes, backend, max_steps,
+                   version, deterministic, env_options, compiler_options):
+    """([S, N] returns, [S, N] lengths) of S stacked params, seed i from seed_keys[i] ([S, 2])."""
+    env_options = dict(env_options or {})
+    if resolve_backend(backend) == "mjx":
+        rollout = _compiled_mjx_rollout(policy, env_name, num_episodes, max_steps, version,
+                                        deterministic, env_options, compiler_options)
+        return jax.device_get(rollout(params, seed_keys))
+    results = [_gym_rollout(policy, jax.tree_util.tree_map(lambda x: x[i], params), env_name,
+                            num_episodes, max_steps, seed_keys[i], version, deterministic, env_options)
+               for i in range(num_seeds)]
+    return np.stack([r for r, _ in results]), np.stack([n for _, n in results])

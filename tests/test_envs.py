@@ -236,64 +236,55 @@ def test_reset_to_and_state_layout(parity):
         env.reset_to(jnp.zeros(2), jnp.zeros(9))
 
 
-def _random_action_rollout(env_name, batch, num_steps, key, extra):
-    """Brax's training wrappers (vmap, 1000-step episodes, auto-reset) around our env, uniform random
-    actions for `num_steps` steps. Returns ((qpos, obs) after reset, (done, truncation, steps, qpos,
-    extra(state)) per step), on the host."""
-    env = AutoResetWrapper(EpisodeWrapper(VmapWrapper(make_env(env_name)), 1000, 1))
+# The wrapper test: EPISODE_LENGTH-step episodes (the mechanism is the same at D4RL's 1000); two
+# hoppers under uniform random actions, which topple them within a few dozen steps, and two holding
+# still (zero action), which keeps a hopper up for 100 steps or more (test_evaluate.py), so their
+# episodes run into the time limit twice.
+EPISODE_LENGTH, WRAPPER_STEPS = 30, 65
+
+
+def test_brax_wrappers_terminate_truncate_and_autoreset():
+    """VmapWrapper + EpisodeWrapper + AutoResetWrapper around the hopper, one compiled rollout: a
+    toppled hopper ends its episode with done=1, truncation=0; one that stays up is cut at exactly
+    EPISODE_LENGTH steps with done=1, truncation=1; either way the auto-reset puts the first state
+    back on the last step, the step counter starts again, and v5's healthy reward is paid on every
+    step but a termination."""
+    env = AutoResetWrapper(EpisodeWrapper(VmapWrapper(make_env("hopper")), EPISODE_LENGTH, 1))
+    batch = 4
+    random_actions = jax.random.uniform(jax.random.PRNGKey(0), (WRAPPER_STEPS, batch, env.action_size),
+                                        minval=-1, maxval=1)
+    actions = random_actions * jnp.array([1.0, 1.0, 0.0, 0.0])[None, :, None]
 
     @jit_long_running
-    def run(key):
+    def run(key, actions):
         state = env.reset(jax.random.split(key, batch))
 
-        def body(state, step_key):
-            action = jax.random.uniform(step_key, (batch, env.action_size), minval=-1, maxval=1)
+        def body(state, action):
             state = env.step(state, action)
             return state, (state.done, state.info["truncation"], state.info["steps"],
-                           state.pipeline_state.qpos, extra(state))
+                           state.pipeline_state.qpos, state.obs, state.metrics["reward_survive"])
 
-        first = (state.pipeline_state.qpos, state.obs)
-        _, outs = jax.lax.scan(body, state, jax.random.split(key, num_steps))
-        return first, outs
+        return (state.pipeline_state.qpos, state.obs), jax.lax.scan(body, state, actions)[1]
 
-    return jax.device_get(run(key))
-
-
-@pytest.mark.xdist_group("test_envs.py-halfcheetah")  # with the cheetah's parity (conftest.py)
-def test_brax_wrappers_truncate_at_1000_and_autoreset():
-    """VmapWrapper + EpisodeWrapper(1000) + AutoResetWrapper on the (never terminating) cheetah:
-    every episode is cut at exactly step 1000 with truncation=1, then starts again from its
-    first state."""
-    batch, num_steps = 2, 1003
-    obs_of = lambda state: state.obs
-    (qpos0, obs0), (done, trunc, steps, qpos, obs) = _random_action_rollout("halfcheetah", batch, num_steps,
-                                                                           jax.random.PRNGKey(3), obs_of)
-    assert done.shape == (num_steps, batch)
-    np.testing.assert_array_equal(np.flatnonzero(done[:, 0]), [999])  # the 1000th step
-    assert np.all(done[999] == 1) and np.all(trunc[999] == 1) and trunc.sum() == batch
-    assert np.all(steps[999] == 1000) and np.all(steps[1000] == 1)
-    np.testing.assert_array_equal(qpos[999], qpos0)  # auto-reset to the first state
-    np.testing.assert_array_equal(obs[999], obs0)
-    assert not np.allclose(qpos[998], qpos0, atol=1e-3)
-    assert np.all(np.isfinite(obs))
-
-
-@pytest.mark.xdist_group("test_envs.py-hopper")
-def test_brax_wrappers_terminate_and_autoreset():
-    """With the hopper under random actions episodes terminate (done=1, truncation=0) and the
-    auto-reset puts the first state back on the terminal step."""
-    batch, num_steps = 4, 80
-    survive_of = lambda state: state.metrics["reward_survive"]
-    (qpos0, _), (done, trunc, steps, qpos, survive) = _random_action_rollout("hopper", batch, num_steps,
-                                                                            jax.random.PRNGKey(0), survive_of)
-    assert done.sum() >= batch  # random actions topple the hopper within 80 steps
-    assert trunc.sum() == 0
+    (qpos0, obs0), (done, trunc, steps, qpos, obs, survive) = jax.device_get(run(jax.random.PRNGKey(3), actions))
+    assert done.shape == (WRAPPER_STEPS, batch) and np.all(np.isfinite(obs))
+    # The hoppers under random actions topple: terminations (done without truncation).
+    assert np.all(((done[:, :2] == 1) & (trunc[:, :2] == 0)).sum(0) >= 1)
+    # The standing ones: cut at the time limit, twice, and nothing else.
+    cut = [EPISODE_LENGTH - 1, 2 * EPISODE_LENGTH - 1]
+    for i in (2, 3):
+        np.testing.assert_array_equal(np.flatnonzero(done[:, i]), cut)
+        np.testing.assert_array_equal(np.flatnonzero(trunc[:, i]), cut)
+    assert np.all(steps[cut[0], 2:] == EPISODE_LENGTH) and np.all(steps[cut[0] + 1, 2:] == 1)
+    assert not np.allclose(qpos[cut[0] - 1, 2:], qpos0[2:], atol=1e-4)  # it moved before the cut
+    # Every episode end: the first state back, the step counter restarts.
     t, i = np.nonzero(done)
     np.testing.assert_array_equal(qpos[t, i], qpos0[i])
-    # v5: the healthy reward is paid on every step but the terminal one.
-    np.testing.assert_array_equal(survive, np.where(done == 1, 0.0, 1.0))
-    later = t + 1 < num_steps
+    np.testing.assert_array_equal(obs[t, i], obs0[i])
+    later = t + 1 < WRAPPER_STEPS
     np.testing.assert_array_equal(steps[t[later] + 1, i[later]], 1)
+    # v5: the healthy reward is paid on every step but a terminal one (a time-limit cut is healthy).
+    np.testing.assert_array_equal(survive, np.where((done == 1) & (trunc == 0), 0.0, 1.0))
 
 
 def test_make_env_errors_and_names():

@@ -1,7 +1,7 @@
 """Evaluation: scores, both backends on policies with known behaviour, the seed axis, caching.
 
-Every MJX test uses the same (policy, env, N, max_steps, options), so the solo rollout is
-compiled once for the module and the seed-vmapped one once more, both for speed (xla_cpu.py).
+Every MJX test evaluates the same three stacked policies (SEED_PARAMS, in some order) with the same
+(env, N, max_steps, options), so the module compiles one MJX program, for speed (xla_cpu.py).
 """
 from __future__ import annotations
 
@@ -12,21 +12,14 @@ import pytest
 
 from cac_jax import evaluate as ev
 from cac_jax.envs import REF_SCORES, normalized_score
-from xla_cpu import JaxWithLongRunningJit
+from xla_cpu import LONG_RUNNING
 
 ENV, N, MAX_STEPS = "hopper", 2, 100
 OBS_DIM, ACT_DIM = 11, 3
 NO_NOISE = {"reset_noise_scale": 0.0}  # both backends start exactly at qpos0, qvel 0
-
-
-@pytest.fixture(scope="module", autouse=True)
-def rollouts_compiled_for_speed():
-    """evaluate compiles its rollouts itself; at the suite's level 0 (conftest.py) one 100-step MJX
-    rollout runs for a minute or more, at xla_cpu.LONG_RUNNING for about a second."""
-    patch = pytest.MonkeyPatch()
-    patch.setattr(ev, "jax", JaxWithLongRunningJit())
-    yield
-    patch.undo()
+# At the suite's level 0 (conftest.py) one 100-step MJX rollout runs for a minute or more, at
+# xla_cpu.LONG_RUNNING for about a second.
+MJX = dict(backend="mjx", max_steps=MAX_STEPS, env_options=NO_NOISE, compiler_options=LONG_RUNNING)
 
 
 def linear_policy(params, obs, key=None):
@@ -87,21 +80,21 @@ def test_normalized_score_golden_values():
 # --- backends agree on policies with known behaviour -------------------------------------------
 
 @pytest.mark.parametrize("action", [0.0, 0.5])
-def test_backends_agree_on_constant_actions(action):
+def test_backends_agree_on_constant_actions(action, mjx_seeds):
     """From the same (noise-free) start: zero action keeps the hopper up for all 100 steps; 0.5
     topples it (Gymnasium terminates it at step 27). Both backends give Gymnasium's return and
     length, so the MJX scan stops counting at the terminal step."""
     ref_return, ref_length = gym_reference(action)
-    key = jax.random.PRNGKey(0)
-    results = {backend: ev.evaluate(linear_policy, constant(action), ENV, N, key, backend=backend,
-                                    max_steps=MAX_STEPS, env_options=NO_NOISE)
-               for backend in ("mjx", "gym")}
-    for backend, result in results.items():
-        assert result.returns.shape == result.lengths.shape == (N,)
+    gym = ev.evaluate(linear_policy, constant(action), ENV, N, jax.random.PRNGKey(0), backend="gym",
+                      max_steps=MAX_STEPS, env_options=NO_NOISE)
+    assert gym.returns.shape == gym.lengths.shape == (N,)
+    assert gym.mean_return == pytest.approx(float(np.mean(gym.returns)))
+    assert gym.normalized_mean == pytest.approx(normalized_score(ENV, gym.mean_return))
+    row = SEED_ACTIONS.index(action)
+    mjx = ev.EvalResult(*(np.asarray(field)[row] for field in mjx_seeds["in order"]))
+    for backend, result in (("gym", gym), ("mjx", mjx)):
         np.testing.assert_array_equal(result.lengths, ref_length, err_msg=backend)
         np.testing.assert_allclose(result.returns, ref_return, rtol=2e-3, err_msg=backend)
-        assert result.mean_return == pytest.approx(float(np.mean(result.returns)))
-        assert result.normalized_mean == pytest.approx(normalized_score(ENV, result.mean_return))
         assert result.std_return == pytest.approx(0.0, abs=1e-3)  # identical starts
     if action == 0.0:
         assert ref_length == MAX_STEPS  # truncated, never terminated
@@ -143,12 +136,36 @@ def _stack(trees):
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
 
-@pytest.mark.parametrize("backend", ["mjx", "gym"])
-def test_seed_axis_matches_solo_calls(backend):
-    """evaluate_seeds on S stacked params gives [S, N]; row i equals evaluate(params_i)."""
+# The MJX module's three policies: constant actions with known episodes, then a random linear one.
+SEED_ACTIONS = (0.0, 0.5)
+SEED_PARAMS = [constant(0.0), constant(0.5), random_linear(4, scale=0.2)]
+
+
+@pytest.fixture(scope="module")
+def mjx_seeds():
+    """evaluate_seeds of SEED_PARAMS on MJX, in order and reversed (one compiled program)."""
+    run = lambda params: ev.evaluate_seeds(linear_policy, _stack(params), ENV, N, jax.random.PRNGKey(7), **MJX)
+    return {"in order": run(SEED_PARAMS), "reversed": run(SEED_PARAMS[::-1])}
+
+
+def test_mjx_seed_axis_rows_are_independent_policies(mjx_seeds):
+    """[S, N] results with [S] summaries; row i depends on params_i only: reversing the stack
+    reverses the rows (up to float reassociation), and the seeds really differ."""
+    seeds, reversed_ = mjx_seeds["in order"], mjx_seeds["reversed"]
+    assert seeds.returns.shape == seeds.lengths.shape == (3, N)
+    assert np.shape(seeds.mean_return) == np.shape(seeds.normalized_mean) == (3,)
+    np.testing.assert_array_equal(seeds.lengths, reversed_.lengths[::-1])
+    np.testing.assert_allclose(seeds.returns, reversed_.returns[::-1], rtol=1e-4)
+    np.testing.assert_allclose(seeds.mean_return, np.mean(seeds.returns, axis=1), rtol=1e-12)
+    assert not np.allclose(seeds.returns[0], seeds.returns[2])
+
+
+def test_gym_seed_axis_matches_solo_calls():
+    """evaluate_seeds on S stacked params gives [S, N]; row i equals evaluate(params_i), and with S
+    keys, seed i uses key i (with reset noise, so that the keys matter)."""
     solo_params = [constant(0.5), random_linear(3), random_linear(4, scale=0.2)]
     key = jax.random.PRNGKey(7)
-    options = dict(backend=backend, max_steps=MAX_STEPS, env_options=NO_NOISE)
+    options = dict(backend="gym", max_steps=MAX_STEPS)
     seeds = ev.evaluate_seeds(linear_policy, _stack(solo_params), ENV, N, key, **options)
     assert seeds.returns.shape == seeds.lengths.shape == (3, N)
     assert np.shape(seeds.mean_return) == np.shape(seeds.normalized_mean) == (3,)
@@ -157,21 +174,18 @@ def test_seed_axis_matches_solo_calls(backend):
         np.testing.assert_array_equal(seeds.lengths[i], solo.lengths)
         np.testing.assert_allclose(seeds.returns[i], solo.returns, rtol=1e-4)
     assert not np.allclose(seeds.returns[0], seeds.returns[1])  # the seeds really differ
-    # One key per seed: seed i uses key i.
     keys = jax.random.split(key, 3)
     per_key = ev.evaluate_seeds(linear_policy, _stack(solo_params), ENV, N, keys, **options)
     solo = ev.evaluate(linear_policy, solo_params[1], ENV, N, keys[1], **options)
     np.testing.assert_allclose(per_key.returns[1], solo.returns, rtol=1e-4)
+    assert not np.allclose(per_key.returns[1], seeds.returns[1])  # key 1, not the shared key
 
 
-def test_mjx_rollout_compiled_once():
+def test_mjx_rollout_compiled_once(mjx_seeds):
     """New params values (as during training) reuse the compiled rollout: no retrace."""
-    key = jax.random.PRNGKey(0)
-    for params in (random_linear(10), random_linear(11)):
-        ev.evaluate(linear_policy, params, ENV, N, key, backend="mjx", max_steps=MAX_STEPS,
-                    env_options=NO_NOISE)
-    compiled = ev._compiled_mjx_rollout(linear_policy, ENV, N, MAX_STEPS, "v5", True, NO_NOISE,
-                                        seed_axis=None)
+    for seed in (10, 11):
+        ev.evaluate_seeds(linear_policy, _stack([random_linear(seed)] * 3), ENV, N, jax.random.PRNGKey(0), **MJX)
+    compiled = ev._compiled_mjx_rollout(linear_policy, ENV, N, MAX_STEPS, "v5", True, NO_NOISE, LONG_RUNNING)
     assert compiled._cache_size() == 1
 
 

@@ -3,7 +3,8 @@
 conftest.py compiles every program at --xla_backend_optimization_level=0: most of the suite's
 programs run for milliseconds, and LLVM's optimisation passes would cost more than they save. A few
 programs run for long enough that level 0's slower code dominates instead; `jit_long_running` jits
-those at level 1 without LLVM's expensive passes. Measured on the 2-core CPU (shared, so noisy):
+those at level 1 without LLVM's expensive passes, and library functions that jit their own
+programs take them as `compiler_options=LONG_RUNNING` (`cac_jax.evaluate`). Measured on the 2-core CPU (shared, so noisy):
 
   program                                   level 0: compile + run   level 1: compile + run
   SAC bandit, 4 seeds x 3000 updates        12 s + 46 s              24 s + 12 s
@@ -24,13 +25,3 @@ def jit_long_running(fun, **jit_kwargs):
     """`jax.jit(fun, **jit_kwargs)` compiled with the LONG_RUNNING settings."""
     return jax.jit(fun, compiler_options=LONG_RUNNING, **jit_kwargs)
 
-
-class JaxWithLongRunningJit:
-    """Stands in for the `jax` module inside a library module whose own jitted programs run long in
-    a test (evaluate's MJX rollouts): `jit` is `jit_long_running`, everything else is jax's.
-    Patch it over the module's `jax` name with monkeypatch.setattr(module, "jax", ...)."""
-
-    jit = staticmethod(jit_long_running)
-
-    def __getattr__(self, name):
-        return getattr(jax, name)
