@@ -4,11 +4,14 @@ import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # The suite is dominated by XLA compiles of small programs that then run for milliseconds, so the
-# CPU backend's LLVM optimisation passes cost more than they save (about a third of the wall time
-# on the 2-core CI machine). The numbers the tests check are compared within one compiled
-# setting, so the level does not change what passes.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+# CPU backend's LLVM optimisation passes cost more than they save: level 0 saves about a third of
+# the wall time on the 2-core CI machine, and skipping LLVM's expensive passes a fifth of what is
+# left of a small agent's compile (SAC, 100 updates: 5.7 s -> 4.5 s; jax's
+# jax_disable_most_optimizations is these two flags). The numbers the tests check are compared
+# within one compiled setting, so the flags do not change what passes.
+for flag in ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"):
+    if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 # Many tests build the same agent and trainer anew (fresh closures, so jit's in-memory cache
 # misses) and compile identical programs; the persistent cache is keyed by the program text, so
 # the second compile is a disk read. Entries are keyed by jax version and flags too: safe to keep.

@@ -2,8 +2,8 @@
 
 The 4-device checks need XLA_FLAGS=--xla_force_host_platform_device_count=4 before JAX starts, so
 they run this file as a script in a subprocess (`main()` below) and assert on the JSON it prints.
-The subprocess also sets --xla_backend_optimization_level=0: it cuts the CPU compile time about
-3x, and both sides of every comparison are compiled with the same flags.
+The subprocess also sets the suite's flags (conftest.py; level 0 cuts the CPU compile time about
+3x), and both sides of every comparison are compiled with the same flags.
 
 Equality standard. The sharded sweep gives each of the 4 devices R/4 runs, i.e. a vmap of 2, while
 the 1-device reference is one vmap of 8. XLA's CPU code for a batch of 2 differs from the code for
@@ -115,7 +115,8 @@ def test_one_device_sweep_is_the_plain_vmap_and_validates_shapes():
 @pytest.fixture(scope="module")
 def four_devices():
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={NUM_DEVICES} --xla_backend_optimization_level=0")
+               XLA_FLAGS=f"--xla_force_host_platform_device_count={NUM_DEVICES} --xla_backend_optimization_level=0 "
+                         "--xla_llvm_disable_expensive_passes=true")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [root, env.get("PYTHONPATH")]))
     proc = subprocess.run([sys.executable, os.path.abspath(__file__)], env=env, capture_output=True,
