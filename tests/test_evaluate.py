@@ -143,19 +143,20 @@ SEED_PARAMS = [constant(0.0), constant(0.5), random_linear(4, scale=0.2)]
 
 @pytest.fixture(scope="module")
 def mjx_seeds():
-    """evaluate_seeds of SEED_PARAMS on MJX, in order and reversed (one compiled program)."""
+    """evaluate_seeds of SEED_PARAMS on MJX, in order and rotated by one (one compiled program)."""
     run = lambda params: ev.evaluate_seeds(linear_policy, _stack(params), ENV, N, jax.random.PRNGKey(7), **MJX)
-    return {"in order": run(SEED_PARAMS), "reversed": run(SEED_PARAMS[::-1])}
+    return {"in order": run(SEED_PARAMS), "rotated": run(SEED_PARAMS[1:] + SEED_PARAMS[:1])}
 
 
 def test_mjx_seed_axis_rows_are_independent_policies(mjx_seeds):
-    """[S, N] results with [S] summaries; row i depends on params_i only: reversing the stack
-    reverses the rows (up to float reassociation), and the seeds really differ."""
-    seeds, reversed_ = mjx_seeds["in order"], mjx_seeds["reversed"]
+    """[S, N] results with [S] summaries; row i depends on params_i only: rotating the stack
+    rotates the rows (up to float reassociation; a rotation, unlike a reversal, also catches rows
+    coming back in reverse), and the seeds really differ."""
+    seeds, rotated = mjx_seeds["in order"], mjx_seeds["rotated"]
     assert seeds.returns.shape == seeds.lengths.shape == (3, N)
     assert np.shape(seeds.mean_return) == np.shape(seeds.normalized_mean) == (3,)
-    np.testing.assert_array_equal(seeds.lengths, reversed_.lengths[::-1])
-    np.testing.assert_allclose(seeds.returns, reversed_.returns[::-1], rtol=1e-4)
+    np.testing.assert_array_equal(seeds.lengths, np.roll(rotated.lengths, 1, axis=0))
+    np.testing.assert_allclose(seeds.returns, np.roll(rotated.returns, 1, axis=0), rtol=1e-4)
     np.testing.assert_allclose(seeds.mean_return, np.mean(seeds.returns, axis=1), rtol=1e-12)
     assert not np.allclose(seeds.returns[0], seeds.returns[2])
 
