@@ -2,7 +2,7 @@
 
 The 4-device checks need XLA_FLAGS=--xla_force_host_platform_device_count=4 before JAX starts, so
 they run this file as a script in a subprocess (`main()` below) and assert on the JSON it prints.
-The subprocess also sets the suite's flags (conftest.py; level 0 cuts the CPU compile time about
+The subprocess inherits the suite's XLA flags (conftest.py; level 0 cuts the CPU compile time about
 3x), and both sides of every comparison are compiled with the same flags.
 
 Equality standard. The sharded sweep gives each of the 4 devices R/4 runs, i.e. a vmap of 2, while
@@ -114,9 +114,9 @@ def test_one_device_sweep_is_the_plain_vmap_and_validates_shapes():
 
 @pytest.fixture(scope="module")
 def four_devices():
-    env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS=f"--xla_force_host_platform_device_count={NUM_DEVICES} --xla_backend_optimization_level=0 "
-                         "--xla_llvm_disable_expensive_passes=true")
+    # the suite's flags (conftest.py put them in XLA_FLAGS) plus the device count
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={NUM_DEVICES}".strip()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags)
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [root, env.get("PYTHONPATH")]))
     proc = subprocess.run([sys.executable, os.path.abspath(__file__)], env=env, capture_output=True,
