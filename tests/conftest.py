@@ -7,9 +7,12 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # CPU backend's LLVM optimisation passes cost more than they save: level 0 saves about a third of
 # the wall time on the 2-core CI machine, and skipping LLVM's expensive passes a fifth of what is
 # left of a small agent's compile (SAC, 100 updates: 5.7 s -> 4.5 s; jax's
-# jax_disable_most_optimizations is these two flags). The numbers the tests check are compared
-# within one compiled setting, so the flags do not change what passes.
-for flag in ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"):
+# jax_disable_most_optimizations is these two flags). XLA's older loop emitters compile a small
+# agent's kernels in about half the time of its MLIR fusion emitters (bandit SAC, 100 updates:
+# 6.0 s -> 3.7 s; CQL 8.8 s -> 4.4 s) and the programs run about as fast. The numbers the tests
+# check are compared within one compiled setting, so the flags do not change what passes.
+for flag in ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+             "--xla_cpu_use_fusion_emitters=false"):
     if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 # Many tests build the same agent and trainer anew (fresh closures, so jit's in-memory cache
