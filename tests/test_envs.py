@@ -2,8 +2,8 @@
 
 Compiling an MJX step of Gymnasium's RK4 models takes minutes on a 2-core CPU, so each env's step
 is compiled once (module-scoped fixture) and applied to all its test states in one vmapped call. The
-MJX programs are compiled for speed (xla_cpu.py): at the suite's default level 0 one vmapped step
-runs for half a minute.
+programs take the suite's compile settings (conftest.py): with XLA's loop emitters, level 0 runs a
+vmapped step as fast as level 1 (0.5 s) and compiles it in about two thirds of the time.
 """
 from __future__ import annotations
 
@@ -16,7 +16,6 @@ from mujoco import mjx
 
 from cac_jax.envs import (ENV_NAMES, REF_SCORES, env_name_from_dataset, gym_id, make_env,
                           make_gym_env)
-from xla_cpu import jit_long_running
 
 # Parity tolerance, elementwise: |mjx - gym| <= ATOL + RTOL * |gym|. float32 MJX against float64
 # C MuJoCo through 4-5 integrator sub-steps with contacts. Measured worst cases (default caps):
@@ -80,7 +79,7 @@ def parity(request):
         start = env.reset_to(q, v)
         return start, env.step(start, a)
 
-    start, state = jit_long_running(jax.vmap(reset_and_step))(
+    start, state = jax.jit(jax.vmap(reset_and_step))(
         jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32), actions)
     return dict(name=name, env=env, qpos=qpos, qvel=qvel, gym_obs=gym_obs,
                 gym_reward=gym_reward, gym_term=gym_term, start=jax.device_get(start),
@@ -255,7 +254,7 @@ def test_brax_wrappers_terminate_truncate_and_autoreset():
                                         minval=-1, maxval=1)
     actions = random_actions * jnp.array([1.0, 1.0, 0.0, 0.0])[None, :, None]
 
-    @jit_long_running
+    @jax.jit
     def run(key, actions):
         state = env.reset(jax.random.split(key, batch))
 

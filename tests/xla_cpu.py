@@ -5,12 +5,16 @@ passes: most of the suite's programs run for milliseconds, and LLVM's optimisati
 more than they save. A few programs run for long enough that level 0's slower code dominates
 instead; `jit_long_running` jits those at level 1 without LLVM's expensive passes, and library
 functions that jit their own programs take the same settings as `compiler_options=LONG_RUNNING`
-(`cac_jax.evaluate`). Measured on the 2-core CPU (shared, so noisy):
+(`cac_jax.evaluate`). Measured on the 2-core CPU with the suite's XLA flags (loop emitters),
+2026-12-16, compile + first run:
 
-  program                                   level 0: compile + run   level 1: compile + run
-  SAC bandit, 4 seeds x 3000 updates        12 s + 46 s              24 s + 12 s
-  CQL bandit, 4 seeds x 500 updates         24 s + 44 s              38 s + 13 s
-  MJX hopper reset_to + step, 100 states    132 s + 36 s             159 s + 0.6 s
+  program                                     level 0            level 1
+  CQL bandit, 4 seeds x 3000 updates          5.7 s + 116 s      6.9 s + 29 s
+  MJX hopper rollout, 3 x 2 episodes x 100    73 s (then 5.4 s)  82 s (then 1.4 s)
+  MJX hopper reset_to + step, 100 states      33-43 s + 0.5 s    55-60 s + 0.5 s
+
+so the training loops and the evaluation rollouts use LONG_RUNNING, and test_envs.py's MJX programs
+(one step of 100 states; 65 steps of 4 hoppers) do not.
 
 The numbers a test checks are computed within one compiled program, so the level changes how fast
 they come, not whether they pass.
