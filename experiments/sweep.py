@@ -129,12 +129,13 @@ def grid_calibration_scores(agent_cfg, traced, obs_dim, act_dim, state, calib, k
     with its own config (`traced`: the grid's [R] values). state [R, ...] -> scores [R, n]."""
     from cac_jax.agents import csac_lcb
 
-    def run_scores(s, hp):
+    def run_scores(s, hp, calib, key):
         cfg = dataclasses.replace(run_config(agent_cfg, hp), calib_batch=None)
         nets = csac_lcb.make_networks(cfg, obs_dim, act_dim)
         return csac_lcb.calibration_scores(cfg, nets, s, calib, key)[0]
 
-    return jax.vmap(run_scores)(state, traced)
+    # one compiled program (the held-out rows are an argument, not constants baked into it)
+    return jax.jit(jax.vmap(run_scores, in_axes=(0, 0, None, None)))(state, traced, calib, key)
 
 
 def lcb_coverage(agent_cfg, traced, obs_dim, act_dim, state, calib, key, alphas, splits: int = 200):

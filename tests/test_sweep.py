@@ -68,11 +68,12 @@ def test_grid_coverage_scores_each_run_with_its_own_config():
     base = csac_lcb.CSACLCBConfig(hidden=(8, 8), critic_hidden=(8, 8), num_critics=3, calib_batch=None)
     traced = {"target_pessimism": jnp.array([0.0, 5.0]), "prior_scale": jnp.array([0.0, 2.0])}
     build = sharding.grid_agent("csac-lcb", base, obs_dim, act_dim)
-    states = jax.vmap(lambda k, h: build(h).init(k))(jax.random.split(jax.random.PRNGKey(0), 2), traced)
+    states = jax.jit(jax.vmap(lambda k, h: build(h).init(k)))(jax.random.split(jax.random.PRNGKey(0), 2), traced)
     key = jax.random.PRNGKey(4)
     scores = np.asarray(sweep.grid_calibration_scores(base, traced, obs_dim, act_dim, states, data.calib, key))
     own = dataclasses.replace(base, target_pessimism=5.0, prior_scale=2.0)
     state_1 = jax.tree.map(lambda x: x[1], states)
-    solo = csac_lcb.calibration_scores(own, csac_lcb.make_networks(own, obs_dim, act_dim), state_1, data.calib, key)[0]
+    nets = csac_lcb.make_networks(own, obs_dim, act_dim)
+    solo = jax.jit(lambda s, calib: csac_lcb.calibration_scores(own, nets, s, calib, key)[0])(state_1, data.calib)
     np.testing.assert_allclose(scores[1], np.asarray(solo), rtol=1e-5, atol=1e-6)
     assert sweep.run_config(base, {"target_pessimism": np.array([0.0, 5.0])}, 1).target_pessimism == 5.0
