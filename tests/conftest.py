@@ -12,24 +12,24 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # agent's kernels in about half the time of its MLIR fusion emitters (bandit SAC, 100 updates:
 # 6.0 s -> 3.7 s; CQL 8.8 s -> 4.4 s) and the programs run about as fast. The numbers the tests
 # check are compared within one compiled setting, so the flags do not change what passes.
-LOOP_EMITTERS = "--xla_cpu_use_fusion_emitters=false"
+SUITE_XLA_FLAGS = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
+                   "--xla_cpu_use_fusion_emitters=false")
 
 
-def xla_accepts(flag: str) -> bool:
-    """Whether this jaxlib's XLA knows `flag`. An unknown flag in XLA_FLAGS aborts the process, and
-    XLA drops flags as its emitters change, so a child process is asked (about 2 s, once a session:
-    the pytest-xdist workers inherit the answer in XLA_FLAGS)."""
-    env = dict(os.environ, XLA_FLAGS=flag, JAX_PLATFORMS="cpu")
+def xla_accepts(flags: str) -> bool:
+    """Whether this jaxlib's XLA knows every flag in `flags`. An unknown flag in XLA_FLAGS aborts the
+    process, and XLA drops flags as its emitters change, so a child process is asked (about 2 s,
+    once a session: the pytest-xdist workers inherit the answer in XLA_FLAGS)."""
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     probe = "import jax.numpy as jnp; jnp.zeros(1).block_until_ready()"
     return subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True).returncode == 0
 
 
 if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller decides, the workers inherit
-    for flag in ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true",
-                 LOOP_EMITTERS):
-        name = flag.split("=")[0]
-        if name not in os.environ.get("XLA_FLAGS", "") and (flag != LOOP_EMITTERS or xla_accepts(flag)):
-            os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+    missing = [flag for flag in SUITE_XLA_FLAGS if flag.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
+    if missing and not xla_accepts(" ".join(missing)):
+        missing = [flag for flag in missing if xla_accepts(flag)]  # keep the ones this XLA knows
+    os.environ["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", "")] + missing).strip()
 # Many tests build the same agent and trainer anew (fresh closures, so jit's in-memory cache
 # misses) and compile identical programs; the persistent cache is keyed by the program text, so
 # the second compile is a disk read. Entries are keyed by jax version and flags too: safe to keep.

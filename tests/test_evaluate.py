@@ -17,8 +17,8 @@ from xla_cpu import LONG_RUNNING
 ENV, N, MAX_STEPS = "hopper", 2, 100
 OBS_DIM, ACT_DIM = 11, 3
 NO_NOISE = {"reset_noise_scale": 0.0}  # both backends start exactly at qpos0, qvel 0
-# At the suite's level 0 (conftest.py) one 100-step MJX rollout runs for a minute or more, at
-# xla_cpu.LONG_RUNNING for about a second.
+# At the suite's level 0 (conftest.py) each further call of this module's MJX rollout runs for
+# 5.4 s, at xla_cpu.LONG_RUNNING for 1.4 s (xla_cpu.py).
 MJX = dict(backend="mjx", max_steps=MAX_STEPS, env_options=NO_NOISE, compiler_options=LONG_RUNNING)
 
 
