@@ -1,9 +1,9 @@
 """MJX envs against Gymnasium (C MuJoCo): one-step parity, termination, reset noise, Brax wrappers.
 
-Compiling an MJX step of Gymnasium's RK4 models takes minutes on a 2-core CPU, so each env's step
-is compiled once (module-scoped fixture) and applied to all its test states in one vmapped call. The
-programs take the suite's compile settings (conftest.py): with XLA's loop emitters, level 0 runs a
-vmapped step as fast as level 1 (0.5 s) and compiles it in about two thirds of the time.
+Compiling an MJX step of Gymnasium's RK4 models takes most of a minute on a 2-core CPU, so each
+env's reset_to + step is compiled once (module-scoped fixture) and applied to its test states one
+by one. The programs take the suite's compile settings (conftest.py): with XLA's loop emitters,
+level 0 runs a step as fast as level 1 and compiles it in about two thirds of the time.
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ def gym_one_step(name: str, qpos, qvel, actions, version: str = "v5"):
 
 @pytest.fixture(scope="module", params=ENV_NAMES)
 def parity(request):
-    """For one env: the test states, Gymnasium's step from them, and MJX's (one compiled call)."""
+    """For one env: the test states, Gymnasium's step from them, and MJX's (one compiled program)."""
     name = request.param
     qpos, qvel = gym_test_states(name)
     env = make_env(name)
@@ -75,15 +75,19 @@ def parity(request):
     actions = actions.astype(np.float32)
     gym_obs, gym_reward, gym_term = gym_one_step(name, qpos, qvel, actions)
 
+    @jax.jit
     def reset_and_step(q, v, a):
         start = env.reset_to(q, v)
         return start, env.step(start, a)
 
-    start, state = jax.jit(jax.vmap(reset_and_step))(
-        jnp.asarray(qpos, jnp.float32), jnp.asarray(qvel, jnp.float32), actions)
+    # One state per call rather than one vmapped call: the unbatched program traces in about a third
+    # of the time and compiles in four fifths (hopper: 6 + 32 s against 16-24 + 40 s), and 100 calls
+    # run in about a second.
+    pairs = [jax.device_get(reset_and_step(q, v, a)) for q, v, a in
+             zip(qpos.astype(np.float32), qvel.astype(np.float32), actions)]
+    start, state = jax.tree.map(lambda *xs: np.stack(xs), *pairs)
     return dict(name=name, env=env, qpos=qpos, qvel=qvel, gym_obs=gym_obs,
-                gym_reward=gym_reward, gym_term=gym_term, start=jax.device_get(start),
-                state=jax.device_get(state))
+                gym_reward=gym_reward, gym_term=gym_term, start=start, state=state)
 
 
 def test_parity_one_step(parity):

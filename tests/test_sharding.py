@@ -5,15 +5,14 @@ they run this file as a script in a subprocess (`main()` below) and assert on th
 The subprocess inherits the suite's XLA flags (conftest.py; level 0 cuts the CPU compile time about
 3x), and both sides of every comparison are compiled with the same flags.
 
-Equality standard. The sharded sweep gives each of the 4 devices R/4 runs, i.e. a vmap of 2, while
-the 1-device reference is one vmap of 8. XLA's CPU code for a batch of 2 differs from the code for
-a batch of 8 (loop vectorisation, reduction order), so the two agree to float32 rounding, not bit
-for bit: a 1-device vmap of 8 against a 1-device vmap of 2 differs by the same few 1e-7. We assert
-1e-6 (absolute, on O(1) quantities) against the vmap of 8, and bit-for-bit equality against the
-1-device vmap run in chunks of 2 runs, which is the same per-device computation: that pins every
-difference on batch width and none on sharding.
+Equality standard. The sharded sweep gives each of the 4 devices R/4 runs, i.e. a vmap of 2. The
+1-device reference is the same per-device computation, one vmap of 2 runs applied to the runs two
+at a time, and the sweep must equal it bit for bit. (A single 1-device vmap of all 8 runs would
+agree only to float32 rounding, a few 1e-7: XLA's CPU code for a batch of 8 vectorises loops and
+orders reductions differently from the code for a batch of 2. That is batch width, not sharding.)
+The hyperparameter grid is another program, so its default rows match the plain runs to 1e-6.
 
-Runtime (2 shared CPU cores): about 45 s, almost all of it the subprocess's four compilations.
+Runtime (2 shared CPU cores): about 40 s, almost all of it the subprocess's three compilations.
 """
 from __future__ import annotations
 
@@ -134,7 +133,6 @@ def test_sweep_runs_on_four_devices_and_outputs_stay_sharded(four_devices):
 
 
 def test_sharded_sweep_matches_the_one_device_vmap(four_devices):
-    assert four_devices["sharded8_vs_vmap8"] <= 1e-6
     # The same per-device computation (a vmap of 2 runs) on one device: bit for bit.
     assert four_devices["sharded8_vs_vmap2_chunks"] == 0.0
     # Sanity: the runs learned something different per seed (the comparison is not vacuous).
@@ -145,7 +143,7 @@ def test_padded_sweep_strips_padding_and_matches(four_devices):
     # 6 runs on 4 devices run as 8; the two padded runs are cut off.
     assert four_devices["sharded6_rows"] == [6]
     assert four_devices["sharded6_num_padded"] == 8
-    assert four_devices["sharded6_vs_vmap8"] <= 1e-6
+    assert four_devices["sharded6_vs_vmap2_chunks"] == 0.0
     assert four_devices["sharded6_device_sets"] == [NUM_DEVICES]
 
 
@@ -213,15 +211,13 @@ def main():
     out = {"num_devices": len(jax.devices())}
 
     vmapped = jax.jit(jax.vmap(train, in_axes=(0, None)))  # one device: device 0
-    ref8 = vmapped(jnp.asarray(keys), data)
     ref2 = [vmapped(jnp.asarray(keys[i:i + 2]), data) for i in range(0, 8, 2)]
     ref2 = jax.tree.map(lambda *xs: np.concatenate(xs), *ref2)
 
     sharded8 = sharding.make_sweep(train, 8)(keys, data)
     out["sharded8_device_sets"], out["sharded8_specs"], out["sharded8_shard_rows"] = _sharding_facts(sharded8)
-    out["sharded8_vs_vmap8"] = _max_diff(sharded8, ref8)
     out["sharded8_vs_vmap2_chunks"] = _max_diff(sharded8, ref2)
-    actor_leaf = jax.tree.leaves(ref8[0].agent.actor.params)[0]
+    actor_leaf = jax.tree.leaves(ref2[0].agent.actor.params)[0]
     out["seed_spread"] = float(np.max(np.abs(np.asarray(actor_leaf[0]) - np.asarray(actor_leaf[1]))))
 
     sweep6 = sharding.make_sweep(train, 6)
@@ -229,7 +225,7 @@ def main():
     out["sharded6_rows"] = sorted({x.shape[0] for x in jax.tree.leaves(sharded6)})
     out["sharded6_num_padded"] = sweep6.num_padded
     out["sharded6_device_sets"] = _sharding_facts(sharded6)[0]
-    out["sharded6_vs_vmap8"] = _max_diff(sharded6, _rows(ref8, slice(0, 6)))
+    out["sharded6_vs_vmap2_chunks"] = _max_diff(sharded6, _rows(ref2, slice(0, 6)))
 
     # seeds x actor lr x miscoverage: rows (seed, lr, miscoverage) in product order; rows 0 and 4 are the defaults.
     hparams = sharding.grid(seed=[0, 1], actor_lr=[cfg.actor_lr, 100 * cfg.actor_lr], miscoverage=[cfg.miscoverage, 0.3])
@@ -250,7 +246,7 @@ def main():
     q_alpha = np.asarray(agents.q_alpha)
     g["q_alpha_vs_static"] = float(np.max(np.abs(q_alpha - np.asarray(static))))
     g["q_alpha_alpha_changes"] = float(abs(q_alpha[0] - q_alpha[1]))
-    plain_rows = _rows(ref8, np.array([0, 1]))
+    plain_rows = _rows(ref2, np.array([0, 1]))
     g["default_rows_vs_plain"] = _max_diff((_rows(grid_state, np.array([0, 4])), _rows(grid_metrics, np.array([0, 4]))),
                                            plain_rows)
     grid_actor = jax.tree.leaves(agents.actor.params)[0]
