@@ -2,8 +2,8 @@
 
 Compiling an MJX step of Gymnasium's RK4 models takes most of a minute on a 2-core CPU, so each
 env's reset_to + step is compiled once (module-scoped fixture) and applied to its test states one
-by one. The programs take the suite's compile settings (conftest.py): with XLA's loop emitters,
-level 0 runs a step as fast as level 1 and compiles it in about two thirds of the time.
+by one. The programs take the suite's compile settings (conftest.py, XLA level 0), which compile
+them faster than level 1 and run them about as fast (xla_cpu.py).
 """
 from __future__ import annotations
 
