@@ -46,9 +46,9 @@ sys.path.insert(0, os.path.dirname(__file__))
 # own. Groups start slowest first (measured with --durations) so that the workers finish together;
 # files not listed follow in collection order. (xdist's own --dist loadgroup cannot be used: with
 # pytest 9 its group suffix no longer reaches the node ids.)
-SLOWEST_FIRST = ("test_baselines.py", "test_envs.py-hopper", "test_evaluate.py", "test_groups.py",
-                 "test_sharding.py", "test_cli.py", "test_envs.py-walker2d", "test_train.py", "test_csac_lcb.py",
-                 "test_bangbang.py", "test_generate.py", "test_csac.py", "test_sweep.py", "test_run.py",
+SLOWEST_FIRST = ("test_baselines.py", "test_envs.py-hopper", "test_evaluate.py", "test_sharding.py",
+                 "test_envs.py-walker2d", "test_csac_lcb.py", "test_groups.py", "test_bangbang.py", "test_cli.py",
+                 "test_train.py", "test_generate.py", "test_sweep.py", "test_run.py", "test_csac.py",
                  "test_envs.py-halfcheetah", "test_reliability.py", "test_coverage.py", "test_readme.py")
 ENVS = ("halfcheetah", "hopper", "walker2d")
 ENV_OF_TEST = {"test_brax_wrappers_terminate_truncate_and_autoreset": "hopper"}
