@@ -13,10 +13,13 @@ ARGS ?=
 
 .PHONY: install test test-slow train baselines dataset behavior bench bench-quick coverage ood bangbang reproduce reproduce-dry-run clean-venv
 
+# With an NVIDIA GPU (nvidia-smi, or libcuda.so.1) tools/install_accel.py adds the CUDA build of the
+# installed jax (jax[cuda12]); CAC_JAX_CPU=1 keeps the CPU build.
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) tools/install_accel.py
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -217,6 +217,8 @@ def on_disk_after_divergence(ckpt) -> str:
 
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    from cac_jax.devices import announce_device
+    announce_device()  # 'device: gpu, 1 x NVIDIA H100 ...' first; a warning when a GPU sits unused
     if args.eval_episodes is None:
         from cac_jax.evaluate import resolve_backend
         args.eval_episodes = 100 if resolve_backend(args.eval_backend) == "mjx" else 10
