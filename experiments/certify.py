@@ -61,7 +61,13 @@ def certification_half(dataset, calib_ratio, split_seed, stats, reward_scale):
     """(Half B, the raw training split) of `dataset` under the run's split."""
     from cac_jax.training.run import certify_halves, split_data
     raw = split_data(dataset, calib_ratio, split_seed)
-    b = certify_halves(raw.calib, split_seed).calib
+    try:
+        b = certify_halves(raw.calib, split_seed).calib
+    except ValueError as err:  # one held-out episode: no A / B split, so no half B to certify on
+        episodes = int(np.unique(np.asarray(raw.calib.episode_ids)).size)
+        raise ValueError(f"no half B to certify on: the held-out split (calib_ratio {calib_ratio}) has {episodes} "
+                         f"episode(s), and halves A and B need at least 2 ({err}); retrain with a larger "
+                         f"--calib-ratio and --certify-holdout") from None
     return cert.Half(b, cert.agent_view(b, stats, reward_scale)), raw.train
 
 
@@ -90,11 +96,33 @@ def restart_states(dataset_name, dataset, calib_ratio, split_seed, count: int, s
 
 def behavior_for(dataset_name: str, train_raw, bc_steps: int = 3000, seed: int = 0):
     """(BehaviorModel, note): the committed beta when there is one, else a Gaussian BC fit on the
-    raw training split (approximate) with the reason in `note`."""
+    raw training split (approximate, DESIGN.md: a user's file has no recorded beta, so the certificate
+    is computed and labelled rather than refused) with the reason in `note`."""
     model, why_not = importance.committed_behavior(str(dataset_name))
     if model is not None:
         return model, None
     return importance.fit_gaussian_bc(train_raw.observations, train_raw.actions, steps=bc_steps, seed=seed), why_not
+
+
+def behavior_note(dataset_name, behavior, why_not) -> str | None:
+    """One line when beta is a fit (the certificate is approximate), None for a committed beta."""
+    if behavior.exact:
+        return None
+    return (f"APPROXIMATE: {dataset_name} has no committed behaviour policy ({why_not}); beta is a Gaussian BC fit "
+            f"on the training split, so the certificate is only as good as that fit")
+
+
+def holdout_note(run_dir, certify_holdout: bool) -> str | None:
+    """One line when the run calibrated on half B too (trained without --certify-holdout), None otherwise."""
+    if certify_holdout:
+        return None
+    return (f"NOT A FINITE-SAMPLE GUARANTEE: {run_dir} was trained without --certify-holdout, so training "
+            f"calibrated on half B too and the policy depends on it (retrain with --certify-holdout)")
+
+
+def verdict_notes(rows) -> list:
+    """'seed i: all thresholds infinite ...' for every row whose certificate certifies nothing."""
+    return [f"seed {row['seed']}: {row['verdict']}" for row in rows if row.get("verdict")]
 
 
 def certify_states(algo, configs, states, policy, policy_params, half, behavior, stats, reward_scale, *, h=0.5,
@@ -137,9 +165,11 @@ def certify_grid(algo, configs, states, policy, policy_params, dataset, dataset_
                           [take(policy_params, i) for i in range(runs)], half, behavior, stats, reward_scale,
                           h=h, miscoverages=miscoverages, env_name=env_name, rollout_episodes=rollout_episodes,
                           seed=seed)
+    notes = [x for x in [behavior_note(dataset_name, behavior, why_not)] if x] + verdict_notes(rows)
     return {"behavior": {"exact": behavior.exact, "source": behavior.source, "why_not_exact": why_not}, "h": float(h),
             "half_b": {"rows": int(half.raw.rewards.shape[0]),
-                       "episodes": int(np.unique(np.asarray(half.raw.episode_ids)).size)}, "runs": rows}
+                       "episodes": int(np.unique(np.asarray(half.raw.episode_ids)).size)}, "runs": rows,
+            "notes": notes}
 
 
 def summary_columns(row: dict) -> dict:
@@ -159,8 +189,11 @@ def _cell(value):
 
 
 def markdown(result: dict) -> str:
+    """certificate.md: the notes (one line each: approximate beta, B used in training, seeds that
+    certify nothing) first, then what was certified and one table row per seed."""
     beh = result["behavior"]
     lines = [f"# Weighted conformal certificate: {result['run_dir']}", "",
+             *(f"**{note}**" for note in result.get("notes", ())), *([""] if result.get("notes") else []),
              f"- algorithm {result['algo']}, dataset {result['dataset']}, update {result['step']}, "
              f"miscoverage alpha = {result['miscoverage']} (certified coverage >= {1 - result['miscoverage']:.3g}), "
              f"smoothing h = {result['h']}",
@@ -168,8 +201,7 @@ def markdown(result: dict) -> str:
              + (f" ({beh['why_not_exact']})" if beh.get("why_not_exact") else ""),
              f"- certification half B: {result['half_b']['rows']} rows, {result['half_b']['episodes']} episodes; "
              + ("never used in training (run trained with --certify-holdout)" if result["b_unused_in_training"] else
-                "WARNING: the run calibrated on all held-out rows, B included, so the policy depends on B "
-                "and the statement is not a finite-sample guarantee (train with --certify-holdout)"),
+                "used by training's calibration (see the note above)"),
              "- test points: every B state with one action a ~ pi_h(.|s); +inf where p_test > alpha "
              "(the policy is too far from the data there to certify anything); L = m - q_hat scale, "
              "scale = the score's denominator (csac-lcb: sigma + score_eps)",
@@ -224,6 +256,8 @@ def certify_run(run_dir: str, h: float = 0.5, miscoverage=None, rollout_episodes
               "half_b": {"rows": int(half.raw.rewards.shape[0]),
                          "episodes": int(np.unique(np.asarray(half.raw.episode_ids)).size)},
               "b_unused_in_training": bool(config.get("certify_holdout", False)),
+              "notes": [x for x in (holdout_note(run_dir, bool(config.get("certify_holdout", False))),
+                                    behavior_note(config["env"], behavior, why_not)) if x] + verdict_notes(rows),
               "rollout_env": env_name if rollout_episodes > 0 else None, "seeds": rows,
               "seconds": round(time.time() - start, 1), "device": jax.devices()[0].device_kind}
     if write:

@@ -116,6 +116,125 @@ def test_effective_sample_size_and_log_weights():
     np.testing.assert_allclose(t, 1 / 3)
 
 
+# --- the certificate's thresholds: each test point normalised on its own, in log space ----------
+
+
+def reference_thresholds(scores, log_w, log_w_test, alpha):
+    """Slow and plain, one test point at a time: p_i = exp(log w_i - log M_j), log M_j = logsumexp of
+    the calibration log weights and w_j's own (no scale shared with other test points), the p of
+    the sorted scores accumulated in exact rationals; the first score whose mass reaches 1 - alpha."""
+    from scipy.special import logsumexp
+
+    order = sorted(range(len(scores)), key=lambda i: (scores[i], i))  # stable, as the module sorts
+    level = 1 - Fraction(str(alpha))
+    out = []
+    for lt in log_w_test:
+        log_mass = float(logsumexp(np.append(log_w, lt)))
+        cum, q = Fraction(0), math.inf
+        for i in order:
+            cum += Fraction(math.exp(log_w[i] - log_mass))
+            if cum >= level:
+                q = float(scores[i])
+                break
+        out.append(q)
+    return np.array(out)
+
+
+def n_eff_reference(log_w):
+    """(sum w)^2 / sum w^2 in logs: exp(2 logsumexp(l) - logsumexp(2 l))."""
+    from scipy.special import logsumexp
+    return math.exp(2 * logsumexp(log_w) - logsumexp(2 * np.asarray(log_w)))
+
+
+def test_thresholds_match_a_log_space_reference_with_weights_over_hundreds_of_nats():
+    """Calibration log weights spread over 600 nats and test log weights over 1,600: no common scale
+    exists (exp of their differences over- or underflows), yet each test point's threshold is the
+    reference's; p_test and n_eff too."""
+    from cac_jax.coverage import certificate as cert
+
+    rng = np.random.default_rng(11)
+    for trial in range(4):
+        n, m = (300, 60) if trial < 3 else (40, 200)
+        scores = rng.exponential(size=n) if trial != 1 else rng.integers(0, 6, n).astype(np.float64)  # ties
+        log_w = rng.uniform(-300, 300, n) + (trial == 2) * 5000.0  # trial 2: far above the float64 range
+        log_w[rng.random(n) < 0.05] = -np.inf  # zero density rows
+        top = np.sort(log_w)[-5:]
+        # test points near the interesting boundary (a few nats around the largest calibration weights)
+        # and far on both sides
+        log_w_test = np.concatenate([rng.choice(top, m // 2) + rng.normal(0, 3, m // 2),
+                                     rng.uniform(-800, 800, m - m // 2) + (trial == 2) * 5000.0])
+        cal = cert.Calibration(scores, log_w, 0.1)
+        got = cert.thresholds(cal, log_w_test)
+        want = reference_thresholds(scores, log_w, log_w_test, 0.1)
+        np.testing.assert_array_equal(got, want)
+        assert 0.1 < np.mean(np.isfinite(got)) < 0.9, trial  # both outcomes exercised
+        from scipy.special import logsumexp
+        p_want = np.exp(log_w_test - np.logaddexp(logsumexp(log_w), log_w_test))
+        np.testing.assert_allclose(cert.p_test_of(cal, log_w_test), p_want, rtol=1e-12)
+        assert np.array_equal(np.isinf(got), cert.p_test_of(cal, log_w_test) > 0.1)  # away from p_test = alpha
+        assert cert.effective_sample_size(cal) == pytest.approx(n_eff_reference(log_w[np.isfinite(log_w)]), rel=1e-12)
+
+
+def test_thresholds_keep_the_exact_rule_at_boundaries():
+    """Equal log weights (any level, even e^-5000) give the unweighted k-th smallest score bit for
+    bit, and p_test = alpha exactly is finite: the float comparison is redone in integers near ties."""
+    from cac_jax.coverage import certificate as cert
+
+    for n, alpha in [(999, 0.18), (9, 0.1), (19, 0.05), (100, 0.1), (4, 0.2), (250, 0.33), (33, 0.9999)]:
+        scores = np.random.default_rng(n).normal(size=n)
+        k = conformal.static_rank(n, alpha)  # the hand rule ceil((n + 1)(1 - alpha)), in integers
+        want = math.inf if k > n else float(np.sort(scores)[k - 1])
+        for level in (0.0, -5000.0, 700.0):
+            cal = cert.Calibration(scores, np.full(n, level), alpha)
+            assert cert.thresholds(cal, [level]).tolist() == [want], (n, alpha, level)
+    # 9 scores of weight 1 at alpha 0.1: p_test = 1/10 = alpha is finite, one ulp more is +inf
+    cal = cert.Calibration(np.arange(9.0), np.zeros(9), 0.1)
+    assert cert.thresholds(cal, [0.0, np.nextafter(0.0, 1.0), 1e-12]).tolist() == [8.0, 8.0, math.inf]
+    # against the exact integer routine on moderate weights (where exp of the log weights is exact enough)
+    rng = np.random.default_rng(12)
+    for _ in range(50):
+        n = int(rng.integers(1, 40))
+        scores, log_w = rng.integers(0, 5, n).astype(np.float64), np.log(rng.integers(1, 4, n).astype(np.float64))
+        log_t = np.log(rng.integers(1, 6, 8).astype(np.float64))
+        alpha = float(rng.choice([0.1, 0.2, 0.25, 0.5]))
+        got = cert.thresholds(cert.Calibration(scores, log_w, alpha), log_t)
+        want = wc.weighted_conformal_quantile(scores, np.exp(log_w - log_w.max()), np.exp(log_t - log_w.max()), alpha)
+        np.testing.assert_array_equal(got, want)
+    # no calibration mass, no rows, bad inputs
+    assert cert.thresholds(cert.Calibration(np.zeros(3), np.full(3, -np.inf), 0.1), [0.0]).tolist() == [math.inf]
+    assert cert.thresholds(cert.Calibration(np.zeros(0), np.zeros(0), 0.1), [0.0, 1.0]).tolist() == [math.inf] * 2
+    for bad in ([np.nan], [np.inf]):
+        with pytest.raises(ValueError, match="test log weights"):
+            cert.thresholds(cert.Calibration(np.zeros(3), np.zeros(3), 0.1), bad)
+    with pytest.raises(ValueError, match="calibration log weights"):
+        cert.thresholds(cert.Calibration(np.zeros(3), np.zeros(2), 0.1), [0.0])
+
+
+def test_a_few_huge_test_weights_leave_the_other_thresholds_and_n_eff_alone():
+    """Issue 33's reproduction: 5,000 calibration log weights ~ N(-20, 5), 1,000 test ones ~ N(-10, 5),
+    then 50 test log weights set to 2,000. Each threshold depends on its own test weight only, so
+    the other 950 keep theirs exactly; the 50 are +inf (p_test ~ 1); n_eff is the calibration
+    weights' alone. (With the old shared scale the 50 pushed every calibration weight to 0: every
+    threshold +inf and n_eff 0.)"""
+    from cac_jax.coverage import certificate as cert
+
+    rng = np.random.default_rng(0)
+    log_w, log_t = rng.normal(-20, 5, 5000), rng.normal(-10, 5, 1000)
+    cal = cert.Calibration(rng.exponential(size=5000), log_w, 0.1)
+    before = cert.thresholds(cal, log_t)
+    spiked = log_t.copy()
+    spiked[:50] = 2000.0
+    after = cert.thresholds(cal, spiked)
+    np.testing.assert_array_equal(after[50:], before[50:])
+    assert np.all(np.isinf(after[:50])) and np.all(cert.p_test_of(cal, spiked)[:50] == 1.0)
+    assert 0.0 < np.mean(np.isinf(before)) < 0.5  # most points certified before and after
+    # a sample of the thresholds against the reference, and n_eff against its formula
+    pick = rng.choice(1000, 12, replace=False)
+    np.testing.assert_array_equal(after[pick], reference_thresholds(cal.scores, log_w, spiked[pick], 0.1))
+    assert cert.effective_sample_size(cal) == pytest.approx(n_eff_reference(log_w), rel=1e-12)
+    assert cert.effective_sample_size(cal) > 1.0
+
+
 # --- coverage under a known covariate shift ------------------------------------------------------
 
 
@@ -200,7 +319,46 @@ def test_log_weights_take_raw_observations_for_beta_and_normalised_ones_for_the_
     np.testing.assert_allclose(got.log_w, want, atol=1e-3)
     assert got.clipped == 0
     clipped = importance.log_weights(beh, policy, jnp.asarray(W), raw, norm, np.ones((n, act_dim), np.float32), h)
-    assert clipped.clipped == n and np.all(np.isfinite(clipped.log_w))
+    assert clipped.clipped == n
+    # a recorded action of exactly 1 is read at u = atanh(ACTION_CLIP) (~7.25) in every dimension
+    u_clip = np.full((n, act_dim), np.arctanh(importance.ACTION_CLIP))
+    want_clip = np.sum(sps.norm.logpdf(u_clip, mu_pi, h * s) - sps.norm.logpdf(u_clip, raw.astype(np.float64) @ V, s),
+                       axis=-1)
+    np.testing.assert_allclose(clipped.log_w, want_clip, rtol=1e-6)
+
+
+def test_drawn_test_actions_are_weighted_at_the_drawn_u_even_where_tanh_hits_the_clip():
+    """sample_smoothed keeps u = mu_pi + h s eps and eps; log_weights of that Draw uses z_pi = eps
+    exactly and z_beta = (u - mu_beta) / s, while atanh(clip(tanh(u))) would read u as 7.25."""
+    rng = np.random.default_rng(7)
+    obs_dim, act_dim, n, h = 4, 2, 64, 0.5
+    raw = rng.normal(size=(n, obs_dim)).astype(np.float32)
+    mu_pi = np.where(np.arange(n)[:, None] % 2 == 0, 12.0, 0.3) * np.ones((n, act_dim))  # half far past the clip
+    log_s = np.full((n, act_dim), -0.5)
+    beh = importance.BehaviorModel(lambda p, o: (o[:, :act_dim] * p, jnp.full(o.shape[:1] + (act_dim,), -0.5)),
+                                   jnp.float32(0.2), True, "toy")
+    key = jax.random.PRNGKey(3)
+    draw = importance.sample_smoothed(key, mu_pi, log_s, h)
+    eps = np.asarray(jax.random.normal(key, (n, act_dim)), np.float64)
+    np.testing.assert_array_equal(draw.eps, eps)
+    np.testing.assert_array_equal(draw.u, mu_pi + h * np.exp(log_s) * eps)
+    np.testing.assert_array_equal(draw.actions, np.tanh(draw.u).astype(np.float32))
+    at_clip = np.any(np.abs(draw.actions.astype(np.float64)) > importance.ACTION_CLIP, axis=-1)
+    assert at_clip.sum() == n // 2  # every far row rounds to +-1 in float32
+    never = lambda p, o: (_ for _ in ()).throw(AssertionError("a Draw's weight needs no policy call"))
+    got = importance.log_weights(beh, never, None, raw, raw, draw, h)
+    assert got.clipped == n // 2
+    mu_b32, _ = beh.mean_log_std(raw)
+    z_beta = (draw.u - mu_b32) / np.exp(log_s)
+    want = np.sum(-math.log(h) - 0.5 * eps ** 2 + 0.5 * z_beta ** 2, axis=-1)  # z_pi = eps, exactly
+    np.testing.assert_array_equal(got.log_w, want)
+    # the same density ratio as log_ratio at u (z_pi recomputed by a subtraction: equal to rounding)
+    np.testing.assert_allclose(got.log_w, importance.log_ratio(draw.u, mu_pi, mu_b32, log_s, h), rtol=1e-9, atol=1e-9)
+    # the old path, atanh(clip(a)) of the float32 action: right where nothing is clipped, wrong where it is
+    policy = lambda p, o: jnp.tanh(jnp.asarray(mu_pi, jnp.float32))
+    old = importance.log_weights(beh, policy, None, raw, raw, draw.actions, h, mu_pi=mu_pi).log_w
+    np.testing.assert_allclose(old[~at_clip], got.log_w[~at_clip], atol=1e-3)
+    assert np.all(np.abs(old[at_clip] - got.log_w[at_clip]) > 1.0)
 
 
 def test_bandwidth_checks():
@@ -313,6 +471,18 @@ def test_certify_cli_on_a_tiny_run(tmp_path, monkeypatch):
         return jax.jit(jax.vmap(trainer.init)), run_chunk
 
     monkeypatch.setattr(cli, "build_programs", build)
+    # record what the certificate computed from, to recompute its numbers below
+    from cac_jax.coverage import certificate as cert
+    calls, scored = [], []
+    thresholds = cert.thresholds
+    monkeypatch.setattr(cert, "thresholds", lambda cal, lw: calls.append((cal, np.asarray(lw))) or thresholds(cal, lw))
+    parts_fn = cert.parts_fn
+
+    def recording_parts_fn(*args):
+        parts = parts_fn(*args)
+        return lambda *a: scored.append(parts(*a)) or scored[-1]
+
+    monkeypatch.setattr(cert, "parts_fn", recording_parts_fn)
     run_dir = str(tmp_path / "run")
     assert cli.main(["--env", str(data), "--algo", "csac-lcb", "--no-eval", "--seeds", "1", "--steps", "200",
                      "--log-every", "100", "--calib-every", "50", "--chunk", "200", "--batch-size", "32",
@@ -332,15 +502,32 @@ def test_certify_cli_on_a_tiny_run(tmp_path, monkeypatch):
     held_out = split_data(load_dataset(str(data)), 0.1, 0).calib.size
     half_a = reload_run(run_dir).run.data.calib.size  # what training calibrated on
     assert 0 < half_a < held_out and half_a + result["half_b"]["rows"] == held_out
-    for row in result["seeds"]:
-        assert 1.0 <= row["n_eff"] <= row["rows"] == result["half_b"]["rows"]
-        assert row["q_hat_median"] == "inf" or isinstance(row["q_hat_median"], float)
-        assert 0.0 <= row["fraction_infinite"] <= 1.0 and row["rollout_points"] > 0
-        # restarted at B's own states: the simulator gives back the recorded observations
-        assert row["restart_points"] == 8 and row["restart_obs_max_abs_diff"] < 1e-5
-        assert 0.0 <= row["restart_coverage_weighted"] <= 1.0
+    (row,) = result["seeds"]
+    assert row["rows"] == result["half_b"]["rows"] and row["rollout_points"] > 0
+    # recomputed from the scores and weights the certificate used: certify_state's test points
+    # (one per B state), then the rollout's and the restart's, each against the same calibration
+    (cal, lw_test), (cal_roll, lw_roll), (cal_restart, lw_restart) = calls
+    assert cal_roll is cal and cal_restart is cal
+    assert cal.scores.shape == cal.log_w.shape == lw_test.shape == (row["rows"],)
+    q = reference_thresholds(cal.scores, cal.log_w, lw_test, 0.1)
+    assert row["fraction_infinite"] == np.mean(np.isinf(q)) and row["fraction_finite"] == np.mean(np.isfinite(q))
+    assert row["q_hat_median"] == cert.number(np.quantile(q, 0.5, method="lower"))
+    assert row["n_eff"] == pytest.approx(n_eff_reference(cal.log_w), rel=1e-9)
+    assert (row["verdict"] is not None) == (row["fraction_finite"] == 0.0)
+    # restarted at B's own states: the simulator gives back the recorded observations; its weighted
+    # coverage is the restart scores' (the last parts call) against the reference thresholds
+    assert row["restart_points"] == 8 and row["restart_obs_max_abs_diff"] < 1e-5
+    restart_score = scored[-1][3]
+    q_restart = reference_thresholds(cal.scores, cal.log_w, lw_restart, 0.1)
+    assert row["restart_coverage_weighted"] == np.mean(restart_score <= q_restart)
+    assert row["restart_fraction_infinite"] == np.mean(np.isinf(q_restart))
+    q_roll = reference_thresholds(cal.scores, cal.log_w, lw_roll, 0.1)
+    assert row["rollout_fraction_infinite"] == np.mean(np.isinf(q_roll))
+    # the run had half B held out; its dataset has no committed beta: one line says so, first in the .md
+    assert not any("certify-holdout" in note for note in result["notes"])
+    assert [note for note in result["notes"] if note.startswith("APPROXIMATE")] == [result["notes"][0]]
     text = open(rundir.paths(run_dir).certificate_md).read()
-    assert "APPROXIMATE" in text and "| seed |" in text
+    assert f"**{result['notes'][0]}**" in text.splitlines() and "| seed |" in text
 
 
 def test_csac_rebrac_certificate_scores_are_its_calibration_scores():

@@ -109,10 +109,120 @@ class Calibration(NamedTuple):
     alpha: float
 
 
+def _log_weights(name: str, x, shape=None) -> np.ndarray:
+    """x as float64; ValueError on NaN or +inf (-inf is a zero density and allowed) or a wrong shape."""
+    x = np.asarray(x, np.float64)
+    if shape is not None and x.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
+    if np.isnan(x).any() or np.isposinf(x).any():
+        raise ValueError(f"{name} contains NaN or +inf")
+    return x
+
+
+def _calibration_weights(cal: Calibration):
+    """(weights [n], c): w_i = exp(log_w_i - c) with c the largest finite calibration log weight
+    (so the largest weight is 1 and sum w lies in [1, n]: nothing overflows, and a calibration
+    weight is 0 only when it is below e^-745 of the largest, i.e. carries no mass anyway). The
+    test points play no part in this scale: each one's p_test depends on its own weight only.
+    c = -inf and weights all 0 when no calibration row has positive weight."""
+    lw = _log_weights("calibration log weights", cal.log_w, np.shape(cal.scores))
+    finite = lw[np.isfinite(lw)]
+    if finite.size == 0:
+        return np.zeros(lw.shape), -np.inf
+    c = float(finite.max())
+    return np.exp(lw - c), c
+
+
+class _TestMass(NamedTuple):
+    """Each test point's weight against B's calibration weights (`_test_mass`)."""
+
+    log_w: np.ndarray  # [m] the test log weights as given
+    shifted: np.ndarray  # [m] log w_j - c, the test log weights on the calibration weights' scale
+    odds: np.ndarray  # [m] x_j = log(w_j / sum_i w_i): p_test_j = sigmoid(x_j); -inf for a zero weight
+    weights: np.ndarray  # [n] exp(log w_i - c) (`_calibration_weights`)
+    c: float  # the calibration scale; -inf when no calibration row has weight
+
+
+def _test_mass(cal: Calibration, log_w_test) -> _TestMass:
+    """The test log weights [m] (or a scalar) read against the calibration weights alone: one
+    logsumexp over B (as log sum exp(log w_i - c), c its largest log weight), then per test point
+    its own log odds x_j. The test log weight is shifted by c before anything else, so that x_j
+    carries the rounding of log w_j - c only (not of two large logs subtracted)."""
+    lt = np.atleast_1d(_log_weights("test log weights", log_w_test))
+    if lt.ndim != 1:
+        raise ValueError(f"test log weights must be a scalar or one-dimensional [m], got shape {lt.shape}")
+    w, c = _calibration_weights(cal)
+    if not np.isfinite(c):  # no calibration mass: every p_test is 1 (see p_test_of)
+        return _TestMass(lt, np.full(lt.shape, np.inf), np.full(lt.shape, np.inf), w, c)
+    shifted = lt - c
+    return _TestMass(lt, shifted, shifted - math.log(w.sum()), w, c)
+
+
+def p_test_of(cal: Calibration, log_w_test) -> np.ndarray:
+    """p_test_j = w_j / (sum_i w_i + w_j) for each test log weight [m] on its own (float64, from
+    logs: no common scale with the other test points). 1.0 where the calibration carries no
+    weight at all (nothing is certified there, as for p_test > alpha)."""
+    t = _test_mass(cal, log_w_test)
+    return np.exp(t.odds - np.logaddexp(0.0, t.odds)) if np.isfinite(t.c) else np.ones(t.log_w.shape)
+
+
+def effective_sample_size(cal: Calibration) -> float:
+    """Kish's n_eff = (sum w)^2 / sum w^2 of B's calibration weights alone (the test points are
+    not calibration rows: a test weight belongs in p_test, not here). 0.0 when every weight is 0."""
+    w, _ = _calibration_weights(cal)
+    return wc.effective_sample_size(w)
+
+
 def thresholds(cal: Calibration, log_w_test) -> np.ndarray:
-    """Weighted q_hat for each test log weight [m] against B's calibration (exact, float64)."""
-    w, wt = wc.weights_from_log(cal.log_w, log_w_test)
-    return np.asarray(wc.weighted_conformal_quantile(cal.scores, w, np.atleast_1d(wt), cal.alpha))
+    """Weighted q_hat [m] for each test log weight [m] (or a scalar) against B's calibration,
+    float64. Per test point j, on its own (DESIGN.md: a common scale over all test points
+    underflows the calibration weights): the smallest sorted score V_(k) whose cumulative weight
+    C_k reaches (1 - alpha)(sum w + w_j), +inf when none does (p_test_j > alpha), the rule and tie
+    convention of `cac_jax.conformal.weighted` (stable sort, >=, finite at p_test = alpha).
+
+    Vectorised: the scores are sorted once; dividing by sum w, the rule is F_k >= (1 - alpha) / (1 -
+    p_test_j) = (1 - alpha) exp(r_j), r_j = log(1 + w_j / sum w) = logaddexp(0, x_j) with x_j the
+    log odds of `_test_mass`, and F the calibration CDF (F_n = 1 exactly), so one searchsorted
+    serves every test point and nothing over- or underflows (r_j is capped where the target is
+    above 1 anyway). Comparisons within float64 rounding of the boundary are redone in exact
+    integers (`weighted_conformal_quantile` on the same scaled weights), so equal weights give
+    the unweighted k-th smallest score bit for bit and p_test = alpha stays finite."""
+    alpha = float(cal.alpha)
+    wc.check_inputs(np.zeros(1), np.ones(1), 1.0, cal.alpha)  # alpha in (0, 1), a Python number
+    scores = np.asarray(cal.scores, np.float64)
+    if scores.ndim != 1 or np.isnan(scores).any():
+        raise ValueError(f"calibration scores must be one-dimensional [n] without NaN, got shape {scores.shape}")
+    t = _test_mass(cal, log_w_test)
+    if not np.isfinite(t.c):  # no calibration mass: nothing reaches any level
+        return np.full(t.log_w.shape, np.inf)
+    n = scores.size
+    order = np.argsort(scores, kind="stable")
+    cdf = np.cumsum(t.weights[order])
+    cdf /= cdf[-1]
+    # (1 - alpha) e^r > 1 already for r > -log(1 - alpha); 700 keeps exp finite for any alpha < 1
+    target = (1.0 - alpha) * np.exp(np.minimum(np.logaddexp(0.0, t.odds), 700.0))
+    k = np.searchsorted(cdf, target, side="left")
+    out = np.where(k < n, scores[order][np.minimum(k, n - 1)], np.inf)
+    # cumsum and division: a few n ulps; exp(r): the rounding of log w_j - c, |x_j| ulps at most
+    with np.errstate(invalid="ignore"):
+        tol = 4.0 * np.finfo(np.float64).eps * (n + 8 + np.where(np.isfinite(t.odds), np.abs(t.odds), 0.0))
+    near = np.zeros(t.log_w.shape, bool)
+    for kk in (k - 1, k):
+        inside = (kk >= 0) & (kk < n)
+        near |= inside & (np.abs(cdf[np.clip(kk, 0, n - 1)] - target) <= tol * target)
+    if near.any():
+        out[near] = wc.weighted_conformal_quantile(scores, t.weights, np.exp(t.shifted[near]), cal.alpha)
+    return out
+
+
+def verdict(summary: dict, miscoverage: float) -> Optional[str]:
+    """One line for a certificate that certifies nothing (every test point has p_test > alpha, so
+    every threshold is +inf), naming n_eff and the fraction of finite thresholds; None otherwise."""
+    if summary["test_points"] == 0 or summary["fraction_finite"] > 0:
+        return None
+    return (f"all thresholds infinite: p_test > alpha = {miscoverage:g} at every one of the {summary['test_points']} "
+            f"test points (n_eff {summary['n_eff']:.3g} of {summary['rows']} B rows, fraction of finite thresholds "
+            f"{summary['fraction_finite']:.3g}): nothing is certified for this policy at this h")
 
 
 def certify_state(parts: Callable, policy: Callable, policy_params, state, half: Half,
@@ -127,43 +237,48 @@ def certify_state(parts: Callable, policy: Callable, policy_params, state, half:
     """
     h = importance.check_bandwidth(h)
     wc.check_inputs(np.zeros(1), np.ones(1), 1.0, miscoverage)  # alpha checked before any work
-    k_data, k_test, k_policy = jax.random.split(key, 3)
     raw, view = half.raw, half.view
     n = int(view.rewards.shape[0])
+    if n == 0:
+        raise ValueError("half B of the held-out episodes has no rows: nothing to calibrate on (the run holds out "
+                         "no episodes; train with --calib-ratio > 0 and --certify-holdout)")
+    k_data, k_test, k_policy = jax.random.split(key, 3)
     m_d, sigma_d, _, scores = parts(state, transition(view), k_data)
     mu_pi = importance.policy_mean(policy, policy_params, view.observations)
     mu_b, log_s = behavior.mean_log_std(raw.observations)
     data_w = importance.log_weights(behavior, policy, policy_params, raw.observations, view.observations,
                                     view.actions, h, mu_pi=mu_pi)
     cal = Calibration(scores, data_w.log_w, miscoverage)
-    a_test = importance.sample_smoothed(k_test, mu_pi, log_s, h)
+    draw = importance.sample_smoothed(k_test, mu_pi, log_s, h)
+    # weighted at the drawn pre-tanh u, not at atanh(clip(a)) of the float32 action
     test_w = importance.log_weights(behavior, policy, policy_params, raw.observations, view.observations,
-                                    a_test, h, mu_pi=mu_pi)
+                                    draw, h)
     q_test = thresholds(cal, test_w.log_w)
-    m_p, sigma_p, _, _ = parts(state, transition(view, a_test), k_policy)
+    m_p, sigma_p, _, _ = parts(state, transition(view, draw.actions), k_policy)
     with np.errstate(invalid="ignore"):
         lower = np.where(np.isinf(q_test), -np.inf, m_p - q_test * sigma_p)
-    w, wt = wc.weights_from_log(data_w.log_w, test_w.log_w)
-    p_test = wc.test_probability(w, wt)
+    p_test = p_test_of(cal, test_w.log_w)
+    n_eff = effective_sample_size(cal)
     q_plain = wc.weighted_conformal_quantile(scores, np.ones(n), 1.0, miscoverage)
     finite = np.isfinite(q_test)
     summary = {
         "rows": n, "episodes": int(np.unique(np.asarray(raw.episode_ids)).size),
-        "n_eff": wc.effective_sample_size(w), "n_eff_fraction": wc.effective_sample_size(w) / max(n, 1),
+        "n_eff": n_eff, "n_eff_fraction": n_eff / n,
         "q_hat_unweighted": number(q_plain),
         "coverage_data_actions_unweighted": float(np.mean(scores <= q_plain)),
         "q_hat_training": None if q_hat_training is None else number(q_hat_training),
         "test_points": int(q_test.size),
-        "fraction_infinite": float(np.mean(~finite)),
+        "fraction_infinite": float(np.mean(~finite)), "fraction_finite": float(np.mean(finite)),
         **_quantiles(q_test, "q_hat"),
         **_quantiles(p_test, "p_test"),
         **_quantiles(lower, "lower_bound"),
         "lower_bound_mean_finite": number(lower[finite].mean()) if finite.any() else None,
         "m_policy_median": float(np.median(m_p)), "scale_policy_median": float(np.median(sigma_p)),
         "scale_data_median": float(np.median(sigma_d)), "m_data_median": float(np.median(m_d)),
-        "action_distance_median": float(np.median(np.linalg.norm(a_test - np.asarray(view.actions), axis=-1))),
+        "action_distance_median": float(np.median(np.linalg.norm(draw.actions - np.asarray(view.actions), axis=-1))),
         "clipped_data_actions": data_w.clipped, "clipped_test_actions": test_w.clipped,
     }
+    summary["verdict"] = verdict(summary, miscoverage)
     return summary, cal
 
 
@@ -236,5 +351,5 @@ def restart_coverage(parts: Callable, policy: Callable, policy_params, state, ca
             "obs_max_abs_diff": float(np.max(np.abs(obs0 - np.asarray(raw_obs, np.float32))))}
 
 
-__all__ = ["parts_fn", "Half", "agent_view", "transition", "number", "Calibration", "thresholds",
-           "certify_state", "rollout_coverage", "restart_coverage"]
+__all__ = ["parts_fn", "Half", "agent_view", "transition", "number", "Calibration", "thresholds", "p_test_of",
+           "effective_sample_size", "verdict", "certify_state", "rollout_coverage", "restart_coverage"]

@@ -98,29 +98,55 @@ def smoothed_policy(policy: Callable, behavior_apply: Callable, stats, h: float)
     return act
 
 
-def sample_smoothed(key, mu_pi, log_std_beta, h: float) -> np.ndarray:
-    """float32 actions tanh(mu_pi + h sigma_beta eps), the test actions a ~ pi_h(.|s). [n, A]."""
+class Draw(NamedTuple):
+    """Test actions a ~ pi_h(.|s) with the draw that made them: u = mu_pi + h sigma_beta eps, a = tanh(u).
+    The weight of a drawn action is evaluated at u itself (`log_ratio_of_draw`), never at
+    atanh(clip(a)): where the actor's pre-tanh mean is large, tanh(u) rounds to +-1 in float32
+    and atanh(clip(a)) would be +-7.25 instead of the u that was drawn."""
+
+    actions: np.ndarray  # [n, A] float32, tanh(u): what the agent's critic is evaluated at
+    u: np.ndarray  # [n, A] float64, the pre-tanh draw
+    eps: np.ndarray  # [n, A] float64, the standard normal noise: z_pi of u, exactly
+
+
+def sample_smoothed(key, mu_pi, log_std_beta, h: float) -> Draw:
+    """The test actions a ~ pi_h(.|s): float32 tanh(mu_pi + h sigma_beta eps), eps ~ N(0, I) from
+    `key`, with u and eps kept (`Draw`). mu_pi, log_std_beta [n, A] -> Draw of [n, A] each."""
     eps = np.asarray(jax.random.normal(key, np.shape(mu_pi)), np.float64)
-    return np.tanh(np.asarray(mu_pi) + h * np.exp(np.asarray(log_std_beta)) * eps).astype(np.float32)
+    u = np.asarray(mu_pi, np.float64) + h * np.exp(np.asarray(log_std_beta, np.float64)) * eps
+    return Draw(np.tanh(u).astype(np.float32), u, eps)
+
+
+def log_ratio_of_draw(draw: Draw, mu_beta, log_std_beta, h: float) -> np.ndarray:
+    """`log_ratio` at a drawn u with z_pi = (u - mu_pi) / (h s) taken as the eps that drew it (exact,
+    not recomputed through a subtraction). draw: [n, A]; mu_beta, log_std_beta [n, A] -> [n] float64."""
+    mu_b, log_s = np.asarray(mu_beta, np.float64), np.asarray(log_std_beta, np.float64)
+    z_beta = (draw.u - mu_b) / np.exp(log_s)
+    return np.sum(-math.log(h) - 0.5 * draw.eps ** 2 + 0.5 * z_beta ** 2, axis=-1)
 
 
 class Weights(NamedTuple):
     log_w: np.ndarray  # [n] float64
-    clipped: int  # rows with an action component at the atanh clip
+    clipped: int  # rows with an action component at the atanh clip (for a Draw: weights exact all the same)
 
 
 def log_weights(behavior: BehaviorModel, policy: Callable, policy_params, raw_obs, policy_obs, actions,
                 h: float, mu_pi: Optional[np.ndarray] = None) -> Weights:
     """log w(s, a) = log pi_h(a|s) - log beta(a|s) at rows (s, a). raw_obs [n, O] (for beta),
-    policy_obs [n, O] (the same states as the policy takes them), actions [n, A] in [-1, 1];
+    policy_obs [n, O] (the same states as the policy takes them), actions [n, A] in [-1, 1]
+    (recorded actions: u = atanh(clip(a))) or a `Draw` of `sample_smoothed` at these states (its
+    own u and eps: exact also where tanh(u) hit the clip; the policy is then not evaluated);
     mu_pi: the policy's pre-tanh means at these states if already computed."""
     h = check_bandwidth(h)
     mu_b, log_s = behavior.mean_log_std(raw_obs)
-    mu = policy_mean(policy, policy_params, policy_obs) if mu_pi is None else mu_pi
-    a = np.asarray(actions, np.float64)
+    a = np.asarray(actions.actions if isinstance(actions, Draw) else actions, np.float64)
     clipped = int(np.sum(np.any(np.abs(a) > ACTION_CLIP, axis=-1)))
+    if isinstance(actions, Draw):
+        return Weights(log_ratio_of_draw(actions, mu_b, log_s, h), clipped)
+    mu = policy_mean(policy, policy_params, policy_obs) if mu_pi is None else mu_pi
     return Weights(log_ratio(pre_tanh(a), mu, mu_b, log_s, h), clipped)
 
 
 __all__ = ["ACTION_CLIP", "check_bandwidth", "pre_tanh", "log_ratio", "BehaviorModel", "committed_behavior",
-           "fit_gaussian_bc", "policy_mean", "smoothed_policy", "sample_smoothed", "log_weights", "Weights"]
+           "fit_gaussian_bc", "policy_mean", "smoothed_policy", "Draw", "sample_smoothed", "log_ratio_of_draw",
+           "log_weights", "Weights"]
