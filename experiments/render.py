@@ -8,9 +8,11 @@ Frames go to the encoder as they are rendered (imageio with its ffmpeg plugin, i
 own ffmpeg binary: H.264 in yuv420p at the env's real-time frame rate unless --fps), into a
 temporary file that is renamed when complete.
 
-MuJoCo needs an OpenGL context without a display: MUJOCO_GL=egl on a machine with a GPU, osmesa
-(software) otherwise, chosen here unless MUJOCO_GL is already set. OSMesa is a system library:
-Debian / Ubuntu `apt-get install libosmesa6`, Fedora `dnf install mesa-libOSMesa`.
+MuJoCo needs an OpenGL context without a display. Before the first frame each backend is tried in a
+child process (a 16x16 context and MuJoCo's render context, about a second): the MUJOCO_GL the user
+set, else egl (a GPU's driver, or Mesa's), then osmesa (software), then glfw where there is a display.
+When none works the message names the missing system library and its package: Debian / Ubuntu
+`apt-get install libosmesa6` (or libegl1), Fedora `dnf install mesa-libOSMesa`.
 
 Exit status: 0 written, 2 bad input, 3 rendering is not available here (the message says why).
 """
@@ -18,14 +20,24 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import subprocess
 import sys
 import warnings
 
 from experiments.helpfmt import HelpFormatter
 
-OSMESA_HINT = ("install the OSMesa library (Debian/Ubuntu: apt-get install libosmesa6; Fedora: dnf install "
-               "mesa-libOSMesa), or render on a GPU machine with MUJOCO_GL=egl")
+# backend -> (the system library it loads, its Debian / Ubuntu package)
+GL_LIBRARIES = {"egl": ("EGL", "libegl1"), "osmesa": ("OSMesa", "libosmesa6")}
+INSTALL_HINT = ("install one (Debian/Ubuntu: apt-get install libosmesa6, or libegl1 on a GPU host; "
+                "Fedora: dnf install mesa-libOSMesa)")
+# what a backend must do to count as working: what Gymnasium's renderer does before its first frame
+GL_PROBE = ("import mujoco\n"
+            "context = mujoco.GLContext(16, 16)\n"
+            "context.make_current()\n"
+            "mujoco.MjrContext(mujoco.MjModel.from_xml_string('<mujoco/>'), mujoco.mjtFontScale.mjFONTSCALE_150)\n"
+            "context.free()\n")
+GL_PROBE_TIMEOUT = 60.0
 # the video `make train` writes at the end of a run: one episode of the best seed, at most this long
 RUN_VIDEO_STEPS = 1000
 RUN_VIDEO_SIZE = (320, 240)
@@ -38,15 +50,82 @@ class RenderingUnavailable(RuntimeError):
     """MuJoCo could not make an offscreen OpenGL context (no OSMesa / EGL library, no GPU...)."""
 
 
-def choose_gl() -> str:
-    """Set MUJOCO_GL (and PYOPENGL_PLATFORM) before MuJoCo's renderer is created, unless the user
-    set it: egl where JAX sees a GPU, else osmesa. Returns the backend in use."""
-    if "MUJOCO_GL" not in os.environ:
-        import jax
-        os.environ["MUJOCO_GL"] = "egl" if jax.default_backend() == "gpu" else "osmesa"
-    backend = os.environ["MUJOCO_GL"]
-    if backend not in GL_BACKENDS:
-        raise ValueError(f"MUJOCO_GL={backend!r}: Gymnasium's MuJoCo renderer takes one of {', '.join(GL_BACKENDS)}")
+def probe_gl(backend: str, timeout: float = GL_PROBE_TIMEOUT) -> str | None:
+    """None when MuJoCo makes an offscreen context with MUJOCO_GL=`backend` (tried in a child
+    process: MuJoCo and PyOpenGL fix their backend when first imported), else why not (one line)."""
+    env = dict(os.environ, MUJOCO_GL=backend)
+    env.pop("PYOPENGL_PLATFORM", None)
+    if backend in ("egl", "osmesa"):
+        env["PYOPENGL_PLATFORM"] = backend
+    try:
+        done = subprocess.run([sys.executable, "-c", GL_PROBE], env=env, capture_output=True, text=True,
+                              timeout=timeout)
+    except (OSError, subprocess.TimeoutExpired) as err:
+        return f"{type(err).__name__}: {err}"
+    if done.returncode == 0:
+        return None
+    lines = [ln.strip() for ln in (done.stderr or "").splitlines() if ln.strip()]
+    return lines[-1][:200] if lines else f"exit status {done.returncode}"
+
+
+def gl_candidates() -> list[str]:
+    """The backends to try, in order: the user's MUJOCO_GL alone, else egl, osmesa (and glfw when
+    there is a display)."""
+    if "MUJOCO_GL" in os.environ:
+        backend = os.environ["MUJOCO_GL"]
+        if backend not in GL_BACKENDS:
+            raise ValueError(f"MUJOCO_GL={backend!r}: Gymnasium's MuJoCo renderer takes one of {', '.join(GL_BACKENDS)}")
+        return [backend]
+    display = os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    return ["egl", "osmesa"] + (["glfw"] if display else [])
+
+
+def find_gl(probe=None) -> tuple[str | None, dict]:
+    """(the first backend of gl_candidates() that works or None, {backend: why not} of those that did not)."""
+    probe = probe or probe_gl
+    failed = {}
+    for backend in gl_candidates():
+        reason = probe(backend)
+        if reason is None:
+            return backend, failed
+        failed[backend] = reason
+    return None, failed
+
+
+def system_library(name: str) -> str | None:
+    """The file of system library `name` ('EGL' -> 'libEGL.so.1') the dynamic loader finds, or None."""
+    import ctypes.util
+    return ctypes.util.find_library(name)
+
+
+def no_gl_reason(failed: dict) -> str:
+    """One line: which backends failed, naming a missing system library where that is the cause, and
+    the command that installs one."""
+    parts = []
+    for backend, reason in failed.items():
+        library, package = GL_LIBRARIES.get(backend, (None, None))
+        if library and system_library(library) is None:
+            parts.append(f"MUJOCO_GL={backend}: lib{library} not found (package {package})")
+        else:
+            parts.append(f"MUJOCO_GL={backend}: {reason}")
+    chosen = ", or unset MUJOCO_GL to try egl and osmesa" if "MUJOCO_GL" in os.environ else ""
+    return f"MuJoCo cannot make an OpenGL context here ({'; '.join(parts)}); {INSTALL_HINT}{chosen}"
+
+
+_WORKING = set()  # backends probed in this process and found working
+
+
+def choose_gl(probe=None) -> str:
+    """Set MUJOCO_GL (and PYOPENGL_PLATFORM) to a backend that works here, before MuJoCo's renderer
+    is created: the user's MUJOCO_GL if it works, else the first of egl, osmesa (glfw) that does.
+    Returns it; raises ValueError for an unknown MUJOCO_GL, RenderingUnavailable when none works."""
+    if os.environ.get("MUJOCO_GL") in _WORKING:
+        return os.environ["MUJOCO_GL"]
+    backend, failed = find_gl(probe)
+    if backend is None:
+        raise RenderingUnavailable(no_gl_reason(failed))
+    _WORKING.add(backend)
+    os.environ["MUJOCO_GL"] = backend
     if backend in ("egl", "osmesa"):
         os.environ.setdefault("PYOPENGL_PLATFORM", backend)
     return backend
@@ -109,7 +188,7 @@ def render_episodes(policy, out: str, episodes: int = 1, width: int = 480, heigh
             first = env.render()
         except Exception as err:  # GL libraries missing or unusable: PyOpenGL / mujoco raise many types
             raise RenderingUnavailable(f"MuJoCo cannot render with MUJOCO_GL={gl} ({type(err).__name__}: "
-                                       f"{str(err).splitlines()[0] if str(err) else ''}); {OSMESA_HINT}") from err
+                                       f"{str(err).splitlines()[0] if str(err) else ''}); {INSTALL_HINT}") from err
         fps = float(fps or env.metadata.get("render_fps") or 30)
         writer = open_writer(tmp, fps)
         sample_key = None if deterministic else jax.random.PRNGKey(seed)
@@ -146,14 +225,26 @@ def render_episodes(policy, out: str, episodes: int = 1, width: int = 480, heigh
 def video_of_best(paths, scores, out: str, timeout: float = 600.0):
     """The video `experiments.train` writes at the end of a run: one episode of the best-scoring
     seed's policy (seed 0 without scores), RUN_VIDEO_SIZE, at most RUN_VIDEO_STEPS steps. Rendered
-    in a child process (a failing GL library cannot take the run down with it); prints one line
-    either way and never raises. Returns `out` or None."""
+    in a child process (a failing GL library cannot take the run down with it), once find_gl() has
+    found a working OpenGL backend; prints one line either way (without one: what is missing, how
+    to install it, and the cac-render command that makes the video later) and never raises.
+    Returns `out` or None."""
     best = 0 if not scores else max(range(len(paths)), key=lambda s: scores[s]["normalized_score"])
     width, height = RUN_VIDEO_SIZE
+    later = f"cac-render --policy {shlex.quote(paths[best])} --out {shlex.quote(out)}"
+    try:
+        gl, failed = find_gl()
+    except ValueError as err:
+        print(f"no video: {err}; then make it from the policy file: {later}")
+        return None
+    if gl is None:
+        print(f"no video: {no_gl_reason(failed)}; then make it from the policy file: {later}")
+        return None
     cmd = [sys.executable, "-m", "experiments.render", "--policy", paths[best], "--episodes", "1", "--out", out,
            "--width", str(width), "--height", str(height), "--max-steps", str(RUN_VIDEO_STEPS), "--quiet"]
     try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                              env=dict(os.environ, MUJOCO_GL=gl))
     except (OSError, subprocess.TimeoutExpired) as err:
         print(f"no video: rendering did not finish ({type(err).__name__}: {err})")
         return None

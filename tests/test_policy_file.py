@@ -224,8 +224,10 @@ def test_rendering_that_fails_is_one_line_and_never_fails_the_run(tmp_path, monk
 
     def fake_run(cmd, **kwargs):
         calls.append(cmd)
+        assert kwargs["env"]["MUJOCO_GL"] == "osmesa"  # the backend the probe found
         return subprocess.CompletedProcess(cmd, 3, "", "error: MuJoCo cannot render with MUJOCO_GL=osmesa (...)\n")
 
+    monkeypatch.setattr(render, "find_gl", lambda: ("osmesa", {"egl": "no EGL"}))
     monkeypatch.setattr(render.subprocess, "run", fake_run)
     config = agents.get_config("csac", hidden=TINY)
     init = actor_of("csac", config, OBS, ACT).init
@@ -240,6 +242,50 @@ def test_rendering_that_fails_is_one_line_and_never_fails_the_run(tmp_path, monk
     assert calls[0][calls[0].index("--policy") + 1] == paths[1]  # the best seed is rendered
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1] == "no video: MuJoCo cannot render with MUJOCO_GL=osmesa (...)"
+
+
+def test_without_an_opengl_backend_the_run_finishes_and_one_line_says_why(finished_run, tmp_path, monkeypatch,
+                                                                          capsys):
+    """Every backend's probe fails and its library is missing: the training run still exits 0 with
+    its files written, no renderer is started, and one line names the libraries, the command that
+    installs one and the cac-render command that makes the video later; cac-render says the same."""
+    from experiments import render, train
+    data, finished = finished_run
+    for name in ("MUJOCO_GL", "DISPLAY", "WAYLAND_DISPLAY"):
+        monkeypatch.delenv(name, raising=False)
+    probed, started = [], []
+    monkeypatch.setattr(render, "probe_gl", lambda backend: probed.append(backend) or "ImportError: no GL library")
+    monkeypatch.setattr(render, "system_library", lambda name: None)
+    monkeypatch.setattr(render.subprocess, "run", lambda cmd, **kwargs: started.append(cmd))
+    run_dir = str(tmp_path / "run")
+    shutil.copytree(finished, run_dir)  # finished: the resume evaluates (in Hopper-v5) and exports, training nothing
+    args = [a for a in TRAIN if a != "--no-eval"]
+    assert train.main(["--env", data, "--run-dir", run_dir, *args, "--resume", "--eval-env", "hopper",
+                       "--eval-backend", "gym", "--eval-episodes", "1", "--video"]) == 0
+    assert probed == ["egl", "osmesa"] and started == []
+    paths = rundir.paths(run_dir)
+    assert not os.path.exists(paths.video) and os.path.exists(os.path.join(run_dir, "summary.json"))
+    best = load_policy(os.path.join(run_dir, "policies", "seed0.msgpack"))
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if "video" in ln]
+    assert len(lines) == 1, lines
+    line = lines[0]
+    assert line.startswith("no video: MuJoCo cannot make an OpenGL context here (MUJOCO_GL=egl: libEGL not found "
+                           "(package libegl1); MUJOCO_GL=osmesa: libOSMesa not found (package libosmesa6)); ")
+    assert "apt-get install libosmesa6" in line
+    policy = re.search(r"cac-render --policy (\S+) --out (\S+)$", line)
+    assert policy and policy.group(2) == paths.video and os.path.dirname(policy.group(1)) == os.path.dirname(best.path)
+    # the render command, asked directly: exit status 3 and the same reason, before any env is made
+    assert render.main(["--policy", policy.group(1), "--out", str(tmp_path / "v.mp4")]) == 3
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: MuJoCo cannot make an OpenGL context here (MUJOCO_GL=egl: libEGL not found")
+    assert "\n" not in err and started == []
+
+
+def test_the_gl_probe_reports_a_backend_that_cannot_load():
+    """A real probe (a child process) of a backend MuJoCo cannot load answers one line, not a traceback."""
+    from experiments import render
+    reason = render.probe_gl("no-such-backend")
+    assert reason and "\n" not in reason and "MUJOCO_GL" in reason
 
 
 def test_the_readme_policy_example_plays_an_episode(tmp_path, monkeypatch):
