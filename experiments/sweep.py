@@ -39,6 +39,8 @@ from cac_jax.training.train import TrainConfig, make_trainer, validate_data
 from cac_jax.types import is_loss_metric
 from experiments.helpfmt import HelpFormatter
 from cac_jax.training import rundir
+from cac_jax.training.checkpoint import Checkpointer, checkpoint_steps_on_disk
+from cac_jax.training.stopping import RESUME_EXIT, TimeBudget
 
 
 def parse_axis(text: str):
@@ -84,6 +86,13 @@ def build_parser():
     p.add_argument("--certify-h", type=float, default=0.5, help="--certify: the smoothing bandwidth h")
     p.add_argument("--certify-rollout-episodes", type=int, default=0,
                    help="--certify: pi_h rollouts per run for the rollout coverage (0 = skip)")
+    p.add_argument("--checkpoint-every", type=int, default=None,
+                   help="updates between checkpoints, one compiled chunk (default: --eval-every); divides --eval-every")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop cleanly with a checkpoint before this many seconds (counted from the start) and "
+                        f"exit with status {RESUME_EXIT}, which means: run it again with --resume")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the sweep in --out/--tag from its newest checkpoint, bit for bit")
     p.add_argument("--out", default="results/sweeps")
     p.add_argument("--tag", default=None, help="sub-directory name (default <env>-<algo>)")
     return p
@@ -117,14 +126,19 @@ def write_json(path, obj):
     os.replace(tmp, path)
 
 
-def cell_summary(axes, hparams, cell, final_scores):
+def cell_summary(axes, hparams, cell, final_scores, diverged=()):
+    """Per grid cell: its hyperparameters, and the mean, std and 95% bootstrap interval of the final
+    scores of its runs that did not diverge (`diverged`: run indices; those are counted, not scored)."""
     out = []
     for c in range(int(cell.max()) + 1):
-        rows = np.where(cell == c)[0]
-        scores = np.asarray([final_scores[i] for i in rows], np.float64)
-        lo, hi = bootstrap_ci(scores)
-        out.append({**{k: float(hparams[k][rows[0]]) for k in axes}, "seeds": int(rows.size),
-                    "score_mean": float(scores.mean()), "score_std": float(scores.std()),
+        rows = [int(i) for i in np.where(cell == c)[0]]
+        healthy = [i for i in rows if i not in diverged]
+        scores = np.asarray([final_scores[i] for i in healthy], np.float64)
+        lo, hi = bootstrap_ci(scores) if scores.size else (None, None)
+        out.append({**{k: float(hparams[k][rows[0]]) for k in axes}, "seeds": len(healthy),
+                    "diverged": len(rows) - len(healthy),
+                    "score_mean": float(scores.mean()) if scores.size else None,
+                    "score_std": float(scores.std()) if scores.size else None,
                     "ci95_low": lo, "ci95_high": hi, "scores": scores.tolist()})
     return out
 
@@ -231,8 +245,23 @@ def sweep_tag(args) -> str:
     return args.tag or f"{os.path.basename(args.env).split('.')[0]}-{args.algo}"
 
 
+def check_sweep_dir(out_dir: str, resume: bool) -> None:
+    """A new sweep must not overwrite one that has checkpoints, and --resume needs one (ValueError,
+    before anything is read, written or compiled)."""
+    ckpts = rundir.paths(out_dir).checkpoints
+    if resume and not checkpoint_steps_on_disk(ckpts):
+        raise ValueError(f"--resume: {ckpts} holds no checkpoint, so there is nothing to resume; nothing was "
+                         f"changed. To start this sweep from update 0, run it without --resume")
+    if not resume and checkpoint_steps_on_disk(ckpts):
+        raise ValueError(f"{out_dir} already holds a sweep (checkpoints in {ckpts}); pass --resume to continue "
+                         f"it, or another --tag")
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
+    budget = TimeBudget(None)  # replaced below once --time-limit is checked; counts from here
     from cac_jax.generation.make import make_missing
     from cac_jax.training.overrides import parse_overrides
     try:
@@ -240,8 +269,12 @@ def main(argv=None):
         from cac_jax.io import check_writable_dir
         check_flags(args, {"seeds": POSITIVE_INT, "seed": NON_NEGATIVE_INT, "calib_ratio": OPEN_UNIT,
                            "split_seed": NON_NEGATIVE_INT, "eval_every": POSITIVE_INT.or_none(),
-                           "eval_episodes": POSITIVE_INT, "policy_coverage_episodes": NON_NEGATIVE_INT})
-        check_writable_dir(os.path.join(args.out, sweep_tag(args)), "the sweep's directory (--out/--tag)")
+                           "eval_episodes": POSITIVE_INT, "policy_coverage_episodes": NON_NEGATIVE_INT,
+                           "checkpoint_every": POSITIVE_INT.or_none()})
+        budget = TimeBudget(args.time_limit, start=budget.start)
+        out_dir = os.path.join(args.out, sweep_tag(args))
+        check_writable_dir(out_dir, "the sweep's directory (--out/--tag)")
+        check_sweep_dir(out_dir, args.resume)
         axes = dict(parse_axis(a) for a in args.axis)
         # dataset=: an agent's per-dataset preset (rebrac's published BC weights), then --set on top
         config = agents.get_config(args.algo, dataset=args.env,
@@ -254,6 +287,9 @@ def main(argv=None):
         eval_every = args.eval_every or args.steps
         if eval_every % args.log_every or args.steps % eval_every:
             raise ValueError(f"--eval-every={eval_every} must be a multiple of --log-every and divide --steps")
+        if args.checkpoint_every and (eval_every % args.checkpoint_every or args.checkpoint_every % args.log_every):
+            raise ValueError(f"--checkpoint-every={args.checkpoint_every} must divide --eval-every={eval_every} "
+                             f"and be a multiple of --log-every={args.log_every}")
         train_cfg = TrainConfig(steps=args.steps, batch_size=args.batch_size, calib_every=args.calib_every,
                                 log_every=args.log_every).validate()
         dataset = load_dataset(args.env, make_missing=make_missing)
@@ -273,6 +309,7 @@ def main(argv=None):
 
     tag = sweep_tag(args)
     out_dir = os.path.join(args.out, tag)
+    paths = rundir.paths(out_dir)
     os.makedirs(out_dir, exist_ok=True)
     from cac_jax.training.runlock import RunDirBusy, RunDirLock
     try:
@@ -280,63 +317,193 @@ def main(argv=None):
     except (RunDirBusy, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    ckpt = Checkpointer(paths.checkpoints)
+    try:
+        return _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, seed_col, cell,
+                      env_name, eval_every, train_cfg, budget)
+    finally:
+        ckpt.close()
+        lock.release()
+
+
+# config.json fields a resumed sweep must share with the one it continues
+RESUME_FIELDS = ("env", "algo", "algo_config", "axes", "seeds", "steps", "eval_every", "eval_episodes",
+                 "checkpoint_every", "train", "calib_ratio", "split_seed", "certify_holdout")
+
+
+def check_resume_meta(path: str, meta: dict) -> None:
+    """ValueError naming the first field of RESUME_FIELDS (or the data's content hash) that differs
+    between the sweep's config.json at `path` and `meta`, the config of the sweep asked for now."""
+    from cac_jax.data.identity import check_same_dataset
+    with open(path) as f:
+        old = json.load(f)
+    check_same_dataset(old.get("dataset"), meta["dataset"], path)
+    field = rundir.first_differing_field(old, meta, RESUME_FIELDS)
+    if field is not None:
+        raise ValueError(f"--resume: {field!r} differs from the sweep's config.json ({old.get(field)!r} there, "
+                         f"{meta.get(field)!r} now); resume with the same flags, or start another --tag")
+
+
+def resume_command(argv_flags: list[str]) -> str:
+    flags = [a for a in argv_flags if a != "--resume"]
+    return " ".join(["python -m experiments.sweep", *flags, "--resume"])
+
+
+def read_progress(path: str) -> dict:
+    """The sweep's bookkeeping beside its checkpoints ({} when there is none yet)."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except FileNotFoundError:
+        return {}
+
+
+def _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, seed_col, cell, env_name,
+           eval_every, train_cfg, budget):
+    from cac_jax.data.identity import dataset_record
+    from cac_jax.evaluate import evaluate_seeds
+    from cac_jax.io import atomic_write_json
+    from cac_jax.lab.csvlog import CsvLog
+    from cac_jax.training.checkpoint import NoReadableCheckpoint
+    from cac_jax.training.run import state_template
+    from cac_jax.training.stopping import RESUME_EXIT, StopRequests, keep_finite_runs, resume_line
+
     num_runs = int(seed_col.shape[0])
     obs_dim, act_dim = run.data.train.obs_dim, run.data.train.act_dim
     build = sharding.grid_agent(args.algo, config, obs_dim, act_dim, run.data.train)
     gamma = getattr(config, "gamma", 0.99)
     mc = discounted_returns_to_go(run.data.train, gamma)
+    checkpoint_every = args.checkpoint_every or eval_every
     meta = {"env": args.env, "algo": args.algo, "algo_config": dataclasses.asdict(config), "axes": axes,
             "seeds": seeds, "steps": args.steps, "eval_every": eval_every, "eval_episodes": args.eval_episodes,
-            "train": dataclasses.asdict(train_cfg), "calib_ratio": args.calib_ratio,
+            "checkpoint_every": checkpoint_every,
+            "train": dataclasses.asdict(train_cfg), "calib_ratio": args.calib_ratio, "split_seed": args.split_seed,
             "train_size": run.data.train.size, "calib_size": run.data.calib.size, "reward_scale": run.reward_scale,
             "certify_holdout": bool(args.certify),
+            # --resume hashes the data's bytes again (cac_jax.data.identity)
+            "dataset": dataset_record(args.env, run.data.train.size + run.data.calib.size,
+                                      trust_cache=not args.resume),
             "data_mc_return_mean": float(mc.mean()), "device": jax.devices()[0].device_kind,
             "jax": jax.__version__, "date": time.strftime("%Y-%m-%d")}
-    write_json(rundir.paths(out_dir).config, meta)
+    if args.resume:
+        try:
+            check_resume_meta(paths.config, meta)
+        except (ValueError, OSError) as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
 
-    blocks = eval_every // args.log_every
+    blocks = checkpoint_every // args.log_every
     hp_tree = {k: jnp.asarray(v) for k, v in hparams.items()}
-    init = jax.jit(jax.vmap(lambda k, h: make_trainer(build(h), train_cfg).init(k)))
-    chunk = jax.jit(jax.vmap(lambda s, d, h: make_trainer(build(h), train_cfg).run_blocks(s, d, blocks),
-                             in_axes=(0, None, 0)))
+    trainer = lambda h: make_trainer(build(h), train_cfg)
+    init = jax.jit(jax.vmap(lambda k, h: trainer(h).init(k)))
+    chunk = jax.jit(jax.vmap(lambda s, d, h: trainer(h).run_blocks(s, d, blocks), in_axes=(0, None, 0)))
     keys = jnp.asarray(sharding.seed_keys(seed_col))
-    state = init(keys, hp_tree)
+    metrics_log, eval_log = CsvLog(paths.metrics), CsvLog(paths.eval)
+    progress = {"done": 0, "diverged": {}, "train_seconds": 0.0, "resumed_at": []}
+    if args.resume:
+        like = jax.eval_shape(init, keys, hp_tree)
+        try:
+            done, state, skipped = ckpt.restore_newest(like)
+        except NoReadableCheckpoint as err:
+            print(f"error: {err}. Nothing was changed; start the sweep again under another --tag", file=sys.stderr)
+            return 2
+        for bad in skipped:
+            moved = ckpt.set_aside(bad.step)
+            print(f"skipping the checkpoint of update {bad.step}, which does not restore ({bad.reason}); "
+                  f"kept as {moved}")
+        old = read_progress(paths.progress)
+        if old.get("done") == done:  # else the progress file predates the checkpoint restored
+            progress.update(old)
+        progress["done"] = done
+        progress["diverged"] = {r: s for r, s in progress["diverged"].items() if s <= done}
+        progress["resumed_at"] = progress.get("resumed_at", []) + [done]
+        metrics_log.truncate_after(done)
+        eval_log.truncate_after(done)
+        print(f"[{tag}] resuming from update {done} of {args.steps}", flush=True)
+    else:
+        for log in (metrics_log, eval_log):
+            log.truncate_after(-1)
+        state, done = init(keys, hp_tree), 0
+    write_json(paths.config, meta)
+
     data_dev = jax.device_put(run.data)
     policy = normalization.wrap_policy(run.agent.policy, run.obs_stats)
     eval_key = jax.random.PRNGKey(10_000)
-    from cac_jax.evaluate import evaluate_seeds
-
-    metric_rows, eval_rows = [], []
     run_cols = [{"run": i, "seed": int(seed_col[i]), **{k: float(hparams[k][i]) for k in axes}} for i in range(num_runs)]
-    final = None
-    start = time.time()
-    for done in range(eval_every, args.steps + 1, eval_every):
-        state, metrics = chunk(state, data_dev, hp_tree)
-        metrics = jax.device_get(metrics)
-        train_s = time.time() - start
-        for b in range(blocks):
-            for i in range(num_runs):
-                metric_rows.append({**run_cols[i], **{k: float(np.asarray(v)[i, b]) for k, v in sorted(metrics.items())}})
+    diverged = {int(r): int(s) for r, s in progress["diverged"].items()}
+
+    def evaluate_now(step):
         params = jax.vmap(run.agent.policy_params)(state.agent)
         result = evaluate_seeds(policy, params, env_name, args.eval_episodes, eval_key, backend=args.eval_backend)
-        final = np.asarray(result.normalized_mean, np.float64)
-        for i in range(num_runs):
-            eval_rows.append({**run_cols[i], "step": done, "normalized_score": float(final[i]),
-                              "return_mean": float(result.mean_return[i]), "train_seconds": round(train_s, 1)})
-        write_csv(rundir.paths(out_dir).metrics, metric_rows)
-        write_csv(rundir.paths(out_dir).eval, eval_rows)
-        finite = all(bool(np.all(np.isfinite(v))) for k, v in metrics.items() if is_loss_metric(k))
-        print(f"[{tag}] {done}/{args.steps} updates, {time.time() - start:.0f} s, finite={finite}, "
-              f"score by cell: {[round(c['score_mean'], 1) for c in cell_summary(axes, hparams, cell, final)]}",
-              flush=True)
-    summary = {**meta, "wall_seconds": round(time.time() - start, 1), "updates_per_second_total":
-               round(num_runs * args.steps / max(time.time() - start, 1e-9), 1),
-               "cells": cell_summary(axes, hparams, cell, final)}
+        scores = np.asarray(result.normalized_mean, np.float64)
+        eval_log.append([{**run_cols[i], "step": step, "normalized_score": float(scores[i]),
+                          "return_mean": float(result.mean_return[i]), "diverged_at": diverged.get(i, ""),
+                          "train_seconds": round(progress["train_seconds"], 1)} for i in range(num_runs)])
+        return scores
+
+    def save_progress():
+        atomic_write_json(paths.progress, {**progress, "diverged": {str(r): s for r, s in diverged.items()}})
+
+    final, chunk_seconds, eval_seconds = None, None, 0.0
+    if done and done % eval_every == 0 and done not in eval_log.steps():
+        final = evaluate_now(done)  # stopped between its checkpoint and that evaluation
+    elif done:
+        final = last_scores(eval_log, num_runs)
+    start = time.time()
+    first_done = done
+    with StopRequests(f"sweep {tag}") as stop:
+        while done < args.steps:
+            step = done + checkpoint_every
+            expected = None if chunk_seconds is None else chunk_seconds + (eval_seconds if step % eval_every == 0 else 0)
+            reason = stop.reason or ("--time-limit" if budget.no_room_for(expected) else None)
+            if reason:
+                print(resume_line(resume_command(args.argv), done, args.steps, reason), flush=True)
+                return RESUME_EXIT
+            t0 = time.time()
+            new_state, metrics = stop.wait_for(chunk, state, data_dev, hp_tree)
+            metrics = jax.device_get(metrics)
+            chunk_seconds = time.time() - t0
+            progress["train_seconds"] += chunk_seconds
+            ok = finite_runs(metrics)
+            for i in np.where(~ok)[0]:
+                if int(i) not in diverged:
+                    diverged[int(i)] = step
+                    print(f"[{tag}] run {i} ({run_cols[i]}) diverged in the chunk ending at update {step}: "
+                          f"stopped, keeping its state of update {done}", flush=True)
+            if all(i in diverged for i in range(num_runs)):
+                save_progress()
+                print(f"error: every run of the sweep diverged by update {step}; the last good checkpoint is "
+                      f"that of update {done} ({paths.checkpoints})", file=sys.stderr)
+                return 3
+            alive = np.asarray([i not in diverged for i in range(num_runs)])
+            state, done = keep_finite_runs(new_state, state, jnp.asarray(alive)), step
+            metrics_log.append([{**run_cols[i], "step": int(np.asarray(metrics["step"])[i, b]),
+                                 **{k: float(np.asarray(v)[i, b]) for k, v in sorted(metrics.items()) if k != "step"}}
+                                for b in range(blocks) for i in range(num_runs)])
+            ckpt.save(done, state)  # before evaluating: a failing evaluation loses no training
+            progress["done"] = done
+            save_progress()
+            if done % eval_every == 0:
+                t0 = time.time()
+                final = evaluate_now(done)
+                eval_seconds = time.time() - t0
+            remaining = (args.steps - done) / checkpoint_every * chunk_seconds
+            scores = "" if final is None else f", score by cell: {cell_scores(cell_summary(axes, hparams, cell, final, diverged))}"
+            print(f"[{tag}] {done}/{args.steps} updates, {budget.elapsed():.0f} s, ETA {remaining:.0f} s{scores}",
+                  flush=True)
+    if final is None:
+        final = evaluate_now(done)
+    wall = time.time() - start
+    summary = {**meta, "wall_seconds": round(wall, 1), "train_seconds": round(progress["train_seconds"], 1),
+               "resumed_at": progress["resumed_at"],
+               "updates_per_second_total": round(num_runs * (done - first_done) / max(wall, 1e-9), 1),
+               "diverged_runs": [{**run_cols[i], "diverged_at": s} for i, s in sorted(diverged.items())],
+               "cells": cell_summary(axes, hparams, cell, final, diverged)}
     if run.agent.conformal is not None:
         alphas = hparams.get("miscoverage", np.full(num_runs, run.agent.requirements.miscoverage, np.float32))
         summary["coverage"] = conformal_coverage(build, hp_tree, state.agent, jax.device_put(run.data.calib),
                                                  jax.random.PRNGKey(7), alphas)
-        write_json(rundir.paths(out_dir).summary, summary)
+        write_json(paths.summary, summary)
         if args.policy_coverage_episodes:
             from cac_jax.evaluate import resolve_backend
             backend = resolve_backend(args.eval_backend)
@@ -354,13 +521,42 @@ def main(argv=None):
             run.obs_stats, run.reward_scale, [float(a) for a in alphas], h=args.certify_h, env_name=env_name,
             rollout_episodes=args.certify_rollout_episodes)
         cert_cols = [summary_columns(row) for row in summary["certificate"]["runs"]]
-    write_csv(rundir.paths(out_dir).runs, [{**run_cols[i], "final_score": float(final[i]), **cert_cols[i]}
-                                                  for i in range(num_runs)])
-    write_json(rundir.paths(out_dir).summary, summary)
+    write_csv(paths.runs, [{**run_cols[i], "final_score": float(final[i]), "diverged_at": diverged.get(i, ""),
+                            **cert_cols[i]} for i in range(num_runs)])
+    write_json(paths.summary, summary)
     print(json.dumps({"tag": tag, "cells": [{k: v for k, v in c.items() if k != "scores"} for c in summary["cells"]],
+                      "diverged_runs": summary["diverged_runs"],
                       "coverage": summary.get("coverage", {}).get("mean_coverage_per_run")}, indent=1))
-    lock.release()
     return 0
+
+
+def cell_scores(cells) -> list:
+    """Each cell's mean score rounded for the console ('diverged' for a cell with no healthy run)."""
+    return [round(c["score_mean"], 1) if c["score_mean"] is not None else "diverged" for c in cells]
+
+
+def finite_runs(metrics) -> np.ndarray:
+    """[R] bool: True for the runs whose every loss metric (`is_loss_metric`) of the chunk is finite."""
+    ok = None
+    for key, value in metrics.items():
+        if is_loss_metric(key):
+            v = np.asarray(value)
+            finite = np.all(np.isfinite(v.reshape(v.shape[0], -1)), axis=1)
+            ok = finite if ok is None else ok & finite
+    return ok if ok is not None else np.ones(np.asarray(metrics["step"]).shape[0], bool)
+
+
+def last_scores(eval_log, num_runs: int):
+    """The newest evaluation's normalized score per run from eval.csv ([R] float64), None if none."""
+    steps = eval_log.steps()
+    if not steps:
+        return None
+    newest = max(steps)
+    rows = [r for r in eval_log.rows() if int(r["step"]) == newest]
+    scores = np.full(num_runs, np.nan)
+    for r in rows:
+        scores[int(r["run"])] = float(r["normalized_score"])
+    return scores
 
 
 if __name__ == "__main__":

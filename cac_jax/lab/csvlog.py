@@ -22,6 +22,10 @@ class CsvLog:
             reader = csv.DictReader(f)
             return reader.fieldnames, list(reader)
 
+    def rows(self) -> list[dict]:
+        """Every row as a dict of strings ([] before the first write)."""
+        return self._read()[1]
+
     def steps(self) -> set[int]:
         return {int(r["step"]) for r in self._read()[1]}
 

@@ -10,6 +10,8 @@ reads them. Every file name lives here, so the layout has one owner:
     <run dir>/summary.json         the finished run's final scores (present = finished)
     <run dir>/runs.csv             a sweep's one row per run of the grid
     <run dir>/checkpoints/         orbax checkpoints (with digests/) of the whole training state
+    <run dir>/progress.json        a sweep's bookkeeping beside its checkpoints: updates done,
+                                   runs stopped by divergence, training seconds, resumes
     <run dir>/policies/            seed<i>.msgpack + .json: the exported actors (cac_jax.policy_file)
     <run dir>/best_seed.mp4        a video of the best seed (`make train`)
     <run dir>/certificate.{json,md} the weighted conformal certificate (experiments.certify)
@@ -36,6 +38,7 @@ class RunPaths(NamedTuple):
     summary = property(lambda self: self._at("summary.json"))
     runs = property(lambda self: self._at("runs.csv"))
     checkpoints = property(lambda self: self._at("checkpoints"))
+    progress = property(lambda self: self._at("progress.json"))
     policies = property(lambda self: self._at("policies"))
     video = property(lambda self: self._at("best_seed.mp4"))
     certificate_json = property(lambda self: self._at("certificate.json"))
@@ -49,6 +52,15 @@ class RunPaths(NamedTuple):
         """config.json as a dict; FileNotFoundError names the file when the directory holds no run."""
         with open(self.config) as f:
             return json.load(f)
+
+
+def first_differing_field(old: dict, new: dict, fields) -> str | None:
+    """The first of `fields` whose JSON form differs between two config.json dicts, else None
+    (what `--resume` checks before continuing a run or a sweep)."""
+    for field in fields:
+        if json.dumps(old.get(field), sort_keys=True) != json.dumps(new.get(field), sort_keys=True):
+            return field
+    return None
 
 
 def paths(run_dir: str) -> RunPaths:
