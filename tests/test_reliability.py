@@ -163,8 +163,22 @@ CORRUPTIONS = {
 }
 
 
+def forget_file_digests(directory, step):
+    """The digest record of a step as a save before file digests existed left it (leaves only)."""
+    path = os.path.join(directory, "digests", f"{step}.json")
+    entry = json.load(open(path))
+    del entry["files"]
+    json.dump(entry, open(path, "w"))
+
+
+@pytest.mark.parametrize("files_recorded", [True, False], ids=["file digests", "no file digests"])
 @pytest.mark.parametrize("corruption", sorted(CORRUPTIONS))
-def test_an_unreadable_newest_checkpoint_is_skipped_with_a_reason(two_checkpoints, corruption, monkeypatch):
+def test_an_unreadable_newest_checkpoint_is_skipped_with_a_reason(two_checkpoints, corruption, files_recorded,
+                                                                  monkeypatch):
+    """With its file digests a damaged step is refused before orbax opens it; without (a step saved
+    before they were recorded) orbax's own read fails, quietly."""
+    if not files_recorded:
+        forget_file_digests(two_checkpoints, 400)
     CORRUPTIONS[corruption](os.path.join(two_checkpoints, "400"))
     noise = []
     monkeypatch.setattr(sys, "unraisablehook", noise.append)
@@ -176,6 +190,8 @@ def test_an_unreadable_newest_checkpoint_is_skipped_with_a_reason(two_checkpoint
     assert [s.step for s in skipped] == [400]
     reason = skipped[0].reason
     assert "\n" not in reason and 0 < len(reason) <= 240, reason
+    if files_recorded and corruption != "missing state directory":
+        assert reason.startswith("DigestMismatch: content digest mismatch:") and "files differ" in reason, reason
     assert noise == []  # orbax's 'Exception ignored in <coroutine>' tracebacks do not leak
     assert os.path.isdir(os.path.join(two_checkpoints, "400"))  # restore_newest moves nothing
 

@@ -124,10 +124,18 @@ def test_a_garbled_checkpoint_is_refused_by_its_digest(tmp_path):
     ckpt.save(400, state_of(2))
     assert sorted(os.listdir(os.path.join(directory, "digests"))) == ["200.json", "400.json"]
     garble(os.path.join(directory, "400"))
+    # the files orbax wrote are compared with their record first: orbax never opens a changed one
     step, state, skipped = ckpt.restore_newest(state_of(0))
     assert step == 200 and [s.step for s in skipped] == [400]
-    assert "content digest mismatch" in skipped[0].reason and "['w']" in skipped[0].reason
+    assert "content digest mismatch" in skipped[0].reason and "files differ" in skipped[0].reason
+    assert "default/ocdbt.process_0/d/" in skipped[0].reason
     np.testing.assert_array_equal(np.asarray(state["w"]), np.asarray(state_of(1)["w"]))
+    # a step without that record (saved before it existed): orbax reads it, the leaf digest refuses it
+    record = json.load(open(ckpt.digest_path(400)))
+    del record["files"]
+    json.dump(record, open(ckpt.digest_path(400), "w"))
+    step, state, skipped = ckpt.restore_newest(state_of(0))
+    assert step == 200 and "content digest mismatch" in skipped[0].reason and "['w']" in skipped[0].reason
     garble(os.path.join(directory, "200"), seed=1)
     with pytest.raises(NoReadableCheckpoint, match="update 400: DigestMismatch.*update 200: DigestMismatch"):
         ckpt.restore_newest(state_of(0))

@@ -20,12 +20,30 @@ step (a kill in between leaves a digest without a step, which the next save of t
 replaces; never a step without its digest). `restore` recomputes the digest of what it read and
 raises `DigestMismatch` if any leaf differs, so `restore_newest` treats the step like an unreadable
 one. A step with no digest file (saved before digests existed) restores unchecked.
+
+Once orbax has committed the step, the same digest file also records every file of the step
+directory ('files': relative path -> size and sha256, `files_digest`). `restore` compares the files
+with it *before* orbax opens them: a truncated, garbled or missing file is refused in one line that
+names it, and orbax never reads it. That matters beyond the reason: orbax reads the arrays in
+concurrent coroutines and, when one read fails, closes its event loop with the others still in
+flight, so their later failures print tracebacks from tensorstore's threads ('RuntimeError: Event
+loop is closed') and asyncio's ('Task exception was never retrieved') at random moments, even after
+the one-line refusal. A step without that record (saved before it existed, or killed between the
+commit and the record) goes straight to orbax; there `_draining_event_loops` makes each event loop
+orbax opens wait for its remaining tasks before it closes, so those reads finish (and their
+errors are collected) while the loop still runs: nothing reaches the console.
+`tests/test_reliability3.py` holds reads in flight on purpose while one fails, and runs a real
+`experiments.train --resume` with every checkpoint garbled.
+
 Cost (2-core CPU, a csac-lcb run state of 4 seeds with its defaults: 86 arrays, 48.8 MB with the
 Adam moments): `state_digest` 0.08 s, against 0.4-0.5 s for orbax's own save and 84 s for a chunk of
-only 100 updates; docs/design.md, "Reliability decisions", has the numbers.
+only 100 updates; docs/design.md, "Reliability decisions", has the numbers. The file digests of a
+state that size (86 arrays of random float32, 46.6 MB on disk) take 0.12 s after the save and 0.07 s
+to check before a restore.
 """
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import gc
 import hashlib
@@ -33,6 +51,7 @@ import json
 import logging
 import os
 import sys
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple, Optional
 
@@ -47,6 +66,9 @@ DIGESTS_DIR = "digests"  # <directory>/digests/<step>.json: the content digest o
 DIGEST_SCHEME = "cac-state-sha256-v1"
 # loggers that print tracebacks (or pages of tensorstore spec) while a damaged step is tried
 _NOISY_LOGGERS = ("absl", "orbax", "asyncio", "jax", "tensorstore")
+# how long a closing event loop of a failed restore waits for its remaining reads (local files: ms)
+DRAIN_TIMEOUT_S = 60.0
+log = logging.getLogger(__name__)
 
 
 class Skipped(NamedTuple):
@@ -112,6 +134,105 @@ def digest_problem(recorded: dict, actual: dict) -> Optional[str]:
             f"(first: {differ[0]})")
 
 
+def files_digest(step_dir: str) -> dict[str, dict]:
+    """{path relative to `step_dir`: {"size": bytes, "sha256": hex}} of every file under it."""
+    paths = sorted(os.path.join(root, name) for root, _, names in os.walk(step_dir) for name in names)
+    with ThreadPoolExecutor(max_workers=max(1, min(8, os.cpu_count() or 1))) as pool:
+        digests = list(pool.map(_file_sha256, paths))
+    return {os.path.relpath(p, step_dir): {"size": size, "sha256": d} for p, (size, d) in zip(paths, digests)}
+
+
+def _file_sha256(path: str) -> tuple[int, str]:
+    h, size = hashlib.sha256(), 0
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+            size += len(block)
+    return size, h.hexdigest()
+
+
+def files_problem(step_dir: str, recorded: dict) -> Optional[str]:
+    """None if every file recorded for a step is there with its size and sha256, else one line
+    naming the first file that is not (files orbax did not write, if any, are not looked at)."""
+    bad = []
+    for rel in sorted(recorded):
+        path, want = os.path.join(step_dir, rel), recorded[rel]
+        try:
+            size = os.path.getsize(path)
+        except OSError:
+            bad.append(f"{rel} is missing")
+            continue
+        if size != want["size"]:
+            bad.append(f"{rel} has {size} bytes, {want['size']} when saved")
+        elif _file_sha256(path)[1] != want["sha256"]:
+            bad.append(f"{rel}: its bytes changed (sha256)")
+    if not bad:
+        return None
+    more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+    return (f"content digest mismatch: {len(bad)} of {len(recorded)} files differ from what was saved, "
+            f"first {bad[0]}{more}")
+
+
+def _drain_then_close(loop, close):
+    """`loop.close` for a loop orbax made: first run it until its remaining tasks are done (their
+    exceptions retrieved), so no tensorstore callback meets a closed loop later."""
+    def draining_close():
+        if not loop.is_closed() and not loop.is_running():
+            pending = [t for t in asyncio.all_tasks(loop) if not t.done()]
+            if pending:
+                log.debug("a restore left %d task(s) running; waiting for them before closing", len(pending))
+                with contextlib.suppress(Exception):
+                    loop.run_until_complete(asyncio.wait(pending, timeout=DRAIN_TIMEOUT_S))
+            for task in pending:
+                if task.done() and not task.cancelled() and task.exception() is not None:
+                    log.debug("a read after the failing one: %s", describe_error(task.exception()))
+        close()
+    return draining_close
+
+
+class _DrainingPolicy(asyncio.AbstractEventLoopPolicy):
+    """The current event loop policy, except that its new loops drain before they close."""
+
+    def __init__(self, inner):
+        self._inner = inner
+
+    def new_event_loop(self):
+        loop = self._inner.new_event_loop()
+        try:
+            loop.close = _drain_then_close(loop, loop.close)
+        except AttributeError:  # a loop class without an instance dict (uvloop): left as it is
+            pass
+        return loop
+
+    def get_event_loop(self):
+        return self._inner.get_event_loop()
+
+    def set_event_loop(self, loop):
+        return self._inner.set_event_loop(loop)
+
+    def get_child_watcher(self):  # Python < 3.14
+        return self._inner.get_child_watcher()
+
+    def set_child_watcher(self, watcher):
+        return self._inner.set_child_watcher(watcher)
+
+
+@contextlib.contextmanager
+def _draining_event_loops():
+    """While a restore runs, the event loops orbax creates (`asyncio_utils.run_sync`: a fresh loop,
+    `run_until_complete`, `close`) finish their tasks before closing (see the module docstring)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the policy API, deprecated in 3.14
+        inner = asyncio.get_event_loop_policy()
+        asyncio.set_event_loop_policy(_DrainingPolicy(inner))
+    try:
+        yield
+    finally:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            asyncio.set_event_loop_policy(inner)
+
+
 @contextlib.contextmanager
 def _quiet_loggers():
     """Orbax and tensorstore log a failed read (an error line, a page of spec, asyncio's 'Event
@@ -166,14 +287,19 @@ class Checkpointer:
         return os.path.join(self.directory, DIGESTS_DIR, f"{int(step)}.json")
 
     def save(self, step: int, state) -> None:
-        """Save `state` as step `step`: its content digest first, then orbax's atomic write."""
+        """Save `state` as step `step`: its content digest first, then orbax's atomic write, then
+        the digest of the files orbax wrote (added to the same record)."""
         step = int(step)
-        if step not in self.all_steps():  # orbax skips an existing step; its digest must stay
+        new = step not in self.all_steps()  # orbax skips an existing step; its digest must stay
+        if new:
             os.makedirs(os.path.join(self.directory, DIGESTS_DIR), exist_ok=True)
-            atomic_write_json(self.digest_path(step), {"scheme": DIGEST_SCHEME, "step": step,
-                                                       "leaves": state_digest(state)}, indent=0)
+            entry = {"scheme": DIGEST_SCHEME, "step": step, "leaves": state_digest(state)}
+            atomic_write_json(self.digest_path(step), entry, indent=0)
         self._manager.save(step, args=ocp.args.StandardSave(state))
         self._manager.wait_until_finished()
+        if new and step in self.all_steps():
+            entry["files"] = files_digest(self.step_path(step))
+            atomic_write_json(self.digest_path(step), entry, indent=0)
         self._prune_digests()
 
     def _prune_digests(self) -> None:
@@ -189,18 +315,31 @@ class Checkpointer:
     def recorded_digest(self, step: int) -> Optional[dict]:
         """The leaf digests recorded for `step`; None for a step saved before digests existed.
         A digest file that cannot be read raises DigestMismatch (the step cannot be checked)."""
+        entry = self._digest_entry(step)
+        return None if entry is None else entry["leaves"]
+
+    def recorded_files(self, step: int) -> Optional[dict]:
+        """The file digests recorded for `step` ({relative path: {size, sha256}}); None for a step
+        saved before they existed or whose save stopped between orbax's commit and the record."""
+        entry = self._digest_entry(step)
+        return None if entry is None else entry.get("files")
+
+    def _digest_entry(self, step: int) -> Optional[dict]:
         path = self.digest_path(step)
         if not os.path.exists(path):
             return None
         try:
             with open(path) as f:
                 entry = json.load(f)
-            leaves = entry["leaves"]
-            if entry.get("scheme") != DIGEST_SCHEME or not isinstance(leaves, dict):
+            if entry.get("scheme") != DIGEST_SCHEME or not isinstance(entry["leaves"], dict):
                 raise ValueError(f"unknown scheme {entry.get('scheme')!r}")
-        except (OSError, ValueError, KeyError, TypeError) as err:
+            files = entry.get("files")
+            if files is not None and not all(isinstance(v, dict) and isinstance(v.get("size"), int)
+                                             and isinstance(v.get("sha256"), str) for v in files.values()):
+                raise ValueError("malformed file digests")
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
             raise DigestMismatch(f"its content digest {path} is unreadable ({type(err).__name__})") from None
-        return leaves
+        return entry
 
     def latest_step(self) -> Optional[int]:
         return self._manager.latest_step()
@@ -220,8 +359,13 @@ class Checkpointer:
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         recorded = self.recorded_digest(step)
+        files = self.recorded_files(step)
+        if files is not None:  # checked before orbax opens anything (module docstring)
+            problem = files_problem(self.step_path(step), files)
+            if problem is not None:
+                raise DigestMismatch(problem)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        with _quiet_loggers():
+        with _quiet_loggers(), _draining_event_loops():
             state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
         if recorded is not None:
             problem = digest_problem(recorded, state_digest(state))
@@ -244,11 +388,16 @@ class Checkpointer:
             if not os.path.isdir(item_dir):
                 skipped.append(Skipped(step, f"its state directory {item_dir} is missing"))
                 continue
-            try:
-                with _quiet_unraisable():
+            reason = None
+            # the exception's traceback holds orbax's tasks: they are collected (and whatever they
+            # log on the way dropped) before the loggers speak again
+            with _quiet_loggers(), _quiet_unraisable():
+                try:
                     state = self.restore(like, step)
-            except Exception as err:  # any failure to read this step is a reason to try an older one
-                skipped.append(Skipped(step, describe_error(err)))
+                except Exception as err:  # any failure to read this step is a reason to try an older one
+                    reason = describe_error(err)
+            if reason is not None:
+                skipped.append(Skipped(step, reason))
                 continue
             return step, state, skipped
         raise NoReadableCheckpoint(self.directory, skipped)
