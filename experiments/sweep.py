@@ -261,6 +261,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.argv = argv
+    from cac_jax.devices import announce_device
+    announce_device()  # 'device: gpu, 1 x NVIDIA H100 ...' first; a warning when a GPU sits unused
     budget = TimeBudget(None)  # replaced below once --time-limit is checked; counts from here
     from cac_jax.generation.make import make_missing
     from cac_jax.training.overrides import parse_overrides

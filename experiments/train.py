@@ -21,6 +21,7 @@ import json
 import math
 import os
 import sys
+import time
 
 import jax
 import numpy as np
@@ -31,6 +32,7 @@ from cac_jax.training.checkpoint import Checkpointer, NoReadableCheckpoint, chec
 from cac_jax.agents.domains import POSITIVE_INT, NON_NEGATIVE_INT, OPEN_UNIT, check_flags
 from cac_jax.io import atomic_open, atomic_write_json, check_writable_dir
 from cac_jax.training.runlock import RunDirBusy, RunDirLock
+from cac_jax.training.stopping import RESUME_EXIT, StopRequests, TimeBudget, resume_line
 from cac_jax.lab.csvlog import CsvLog
 from cac_jax.training.overrides import parse_overrides
 from cac_jax.training.run import build_run, current_field_names, seed_keys_of, state_template
@@ -92,6 +94,9 @@ def build_parser():
                    "policy to <run-dir>/best_seed.mp4 (`make train` passes it; experiments.render)")
     p.add_argument("--run-dir", default=None, help="default runs/<env>-<algo>-s<seeds>")
     p.add_argument("--resume", action="store_true", help="continue from the run directory's last checkpoint")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop cleanly with a checkpoint before this many seconds (counted from the start) and exit "
+                        f"with status {RESUME_EXIT}: run it again with --resume. SIGTERM / Ctrl-C stop the same way")
     p.add_argument("--stop-after-chunks", type=int, default=None, help=argparse.SUPPRESS)  # tests: simulate a kill
     return p
 
@@ -215,8 +220,16 @@ def on_disk_after_divergence(ckpt) -> str:
     return f"the last good checkpoint on disk is that of update {step} ({ckpt.step_path(step)})"
 
 
+def resume_command(args) -> str:
+    """The command line that continues this run (the one that was run, with --resume)."""
+    flags = [a for a in (args.argv or []) if a != "--resume"]
+    return " ".join(["python -m experiments.train", *flags, "--resume"])
+
+
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     from cac_jax.devices import announce_device
     announce_device()  # 'device: gpu, 1 x NVIDIA H100 ...' first; a warning when a GPU sits unused
     if args.eval_episodes is None:
@@ -224,6 +237,7 @@ def main(argv=None):
         args.eval_episodes = 100 if resolve_backend(args.eval_backend) == "mjx" else 10
     run_dir = args.run_dir or os.path.join("runs", f"{os.path.basename(args.env).split('.')[0]}-{args.algo}-s{args.seeds}")
     try:
+        args.budget = TimeBudget(args.time_limit)  # counted from here
         check_run_dir(args, run_dir)
         train_cfg, chunk, algo_cfg, env_name, data, stats, agent = prepare(args)
     except (ValueError, FileNotFoundError) as err:
@@ -346,12 +360,20 @@ def _run(args, run_dir, config, ckpt, train_cfg, chunk, env_name, data, stats, a
     if resuming and done % eval_every == 0 and done < args.steps and done not in eval_log.steps():
         last_eval = evaluate_now(done)  # a run stopped between its checkpoint and that evaluation
     with tqdm(total=args.steps, initial=done, unit="upd", unit_scale=True, desc=f"{args.algo} x{args.seeds}",
-              dynamic_ncols=True) as bar:
+              dynamic_ncols=True) as bar, StopRequests(f"training {run_dir}") as stop:
+        chunk_seconds, budget = None, args.budget
         while done < args.steps:
             if args.stop_after_chunks is not None and chunks_run >= args.stop_after_chunks:
                 print(f"stopping after {chunks_run} chunk(s) as asked (resume with --resume)")
                 return 0
-            new_state, metrics = run_chunk(state, data_dev)
+            reason = stop.reason or ("--time-limit" if budget.no_room_for(chunk_seconds) else None)
+            if reason:
+                bar.close()
+                print(resume_line(resume_command(args), done, args.steps, reason), flush=True)
+                return RESUME_EXIT
+            t0 = time.time()
+            new_state, metrics = stop.wait_for(run_chunk, state, data_dev)
+            chunk_seconds = time.time() - t0
             metrics = jax.device_get(metrics)
             step = done + chunk
             try:
