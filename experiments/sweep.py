@@ -512,6 +512,9 @@ def _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, s
             summary["policy_coverage"] = policy_coverage(
                 build, hp_tree, gamma, state.agent, jax.vmap(run.agent.policy_params)(state.agent), run.agent.policy,
                 run.obs_stats, env_name, backend, num_episodes=args.policy_coverage_episodes)
+    profiles = width_profiles(run, state.agent, num_runs)
+    if profiles is not None:
+        summary["width_profile"] = profiles
     cert_cols = [{} for _ in range(num_runs)]
     if args.certify:
         from experiments.certify import certify_grid, summary_columns
@@ -530,6 +533,18 @@ def _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, s
                       "diverged_runs": summary["diverged_runs"],
                       "coverage": summary.get("coverage", {}).get("mean_coverage_per_run")}, indent=1))
     return 0
+
+
+def width_profiles(run, states, num_runs: int, rows: int = 10_000):
+    """csac-rebrac: each run's conformal width at the data's actions, at them pushed out by delta and
+    at the policy's actions (`csac_rebrac.width_profile`) on the first `rows` held-out rows; None
+    for other agents. The base config's agent scores every run (the width's kind is not a grid axis)."""
+    from cac_jax.agents import csac_rebrac
+    if not isinstance(run.config, csac_rebrac.CSACReBRACConfig):
+        return None
+    calib = jax.tree.map(lambda x: x[:rows], run.data.calib)
+    return [{"run": i, **csac_rebrac.width_profile(run.agent, jax.tree.map(lambda x: x[i], states), calib)}
+            for i in range(num_runs)]
 
 
 def cell_scores(cells) -> list:
