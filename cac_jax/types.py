@@ -151,7 +151,11 @@ class Agent(NamedTuple):
     `config.requirements()` to normalise the split data, then calls make with `train_data=` the
     training split as the agent will see it (after normalisation): the one optional fit step. An
     agent that fits something on data (csac-group's k-means groups) fits it there; the others
-    ignore it. `cac_jax.training.train.validate_data` refuses a calibration split smaller than
+    ignore it. A module whose make also takes an `obs_stats` keyword gets the
+    `normalization.ObsStats` that split was normalised with (identity when not normalised), so
+    what it fits on raw observations (csac-rebrac's committed behaviour policy) can be mapped to
+    the agent's inputs; `agents.make_agent` passes it only to such a make.
+    `cac_jax.training.train.validate_data` refuses a calibration split smaller than
     `agent.requirements.min_calibration_size`.
     """
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import inspect
 import types
 
 # registry name -> module in cac_jax.agents holding PRESETS[name]
@@ -106,12 +107,18 @@ def get_config(name: str, dataset=None, **overrides):
     return dataclasses.replace(config, **overrides)
 
 
-def make_agent(name: str, obs_dim: int, act_dim: int, config=None, train_data=None, **overrides):
+def make_agent(name: str, obs_dim: int, act_dim: int, config=None, train_data=None, obs_stats=None, **overrides):
     """Build the registered algorithm `name` (config: a full config, else the preset + overrides).
     train_data: the training split as the agent will see it (after normalisation), for agents that
-    fit something on data (csac-group's groups); every other agent ignores it."""
+    fit something on data (csac-group's groups); every other agent ignores it. obs_stats: the
+    `normalization.ObsStats` train_data's observations were normalised with (identity when the
+    agent takes raw ones), handed only to a module whose `make` takes an `obs_stats` keyword
+    (csac-rebrac's behaviour width maps them back to the raw observations beta takes)."""
     if config is None:
         config = get_config(name, **overrides)
     elif name not in ALGORITHMS:
         raise ValueError(f"unknown algorithm {name!r}; known: {', '.join(available())}")
-    return module_of(name).make(config, obs_dim, act_dim, train_data=train_data)
+    make = module_of(name).make
+    if obs_stats is not None and "obs_stats" in inspect.signature(make).parameters:
+        return make(config, obs_dim, act_dim, train_data=train_data, obs_stats=obs_stats)
+    return make(config, obs_dim, act_dim, train_data=train_data)

@@ -115,6 +115,9 @@ FIELD_DOMAINS: dict[str, Domain] = {
     "group_radius": NON_NEGATIVE, "lambda_actor": NON_NEGATIVE,
     # bang-bang
     "a_max": HALF_OPEN_UNIT, "policy_epsilon": CLOSED_UNIT,
+    # csac-rebrac's widths
+    "width_scale": POSITIVE, "behavior_power": POSITIVE, "behavior_fit_steps": POSITIVE_INT,
+    "behavior_fit_hidden": LAYERS, "rnd_hidden": LAYERS, "rnd_dim": POSITIVE_INT, "rnd_lr": POSITIVE,
 }
 
 # (lower, upper) field pairs that must be ordered where a config has both

@@ -50,7 +50,9 @@ def build_run(algo: str, config, dataset: Dataset, *, calib_ratio: float = 0.1, 
               certify_holdout: bool = False) -> BuiltRun:
     """Split `dataset` by episode, normalise states / scale rewards as `config.requirements()` asks
     (statistics from the training split only), then build agent `algo` with `config`, handing it the
-    training split to fit what it fits there (e.g. csac-group's groups; see `cac_jax.types.Agent`).
+    training split to fit what it fits there (e.g. csac-group's groups; see `cac_jax.types.Agent`)
+    and, to an agent whose make takes them, the observation statistics (`obs_stats`: csac-rebrac's
+    behaviour width).
     certify_holdout: keep half B of the held-out episodes (`certify_halves`) out of `data.calib`,
     so training calibrates on half A only and B stays untouched for the certificate (default off:
     training calibrates on every held-out row, as before).
@@ -66,7 +68,8 @@ def build_run(algo: str, config, dataset: Dataset, *, calib_ratio: float = 0.1, 
     if needs.normalizes_rewards:
         scale = return_range_reward_scale(data.train)
         data = OfflineData(*(d._replace(rewards=(np.asarray(d.rewards) * scale).astype(np.float32)) for d in data))
-    agent = agents.make_agent(algo, data.train.obs_dim, data.train.act_dim, config=config, train_data=data.train)
+    agent = agents.make_agent(algo, data.train.obs_dim, data.train.act_dim, config=config, train_data=data.train,
+                              obs_stats=stats)
     return BuiltRun(agent, config, data, stats, scale)
 
 
