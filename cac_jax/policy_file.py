@@ -16,12 +16,23 @@ holding a map
 
 and beside it a JSON side-car (same stem, '.json') with the same metadata plus the msgpack file's
 sha256, for people and tools that read JSON. The msgpack file alone is enough to load the policy.
+
+Integrity: the metadata records `arrays_sha256`, a digest of the arrays (`arrays_digest`: the
+params' leaves in key order, then obs_mean and obs_std, each as its key, dtype, shape and bytes), so
+the msgpack file checks itself: one changed byte in an array is refused. When the side-car is there
+it must agree with the file: its `policy_file_sha256` must be the file's sha256 (a truncated or
+edited file, or a side-car of another file, is refused) and every metadata field must be the file's
+own (a side-car whose `algo_config.hidden` was edited no longer describes the arrays, and is
+refused). Each refusal is one PolicyFileError naming the file. Files written before the digest
+existed (no `arrays_sha256`) still load: their arrays are checked only against the side-car's sha256
+of the whole file, when the side-car records one.
 Metadata: algo and algo_config (the config's fields, as `experiments.train` records them), obs_dim,
 act_dim, action_low / action_high ([act_dim]: the env's action bounds; the actor's output in
 [-1, 1] is mapped onto them), env / env_version / gym_id (null when the run named no env), dataset
 ({source, content_sha256, transitions}), score (the evaluation of these parameters: normalized_score,
 return_mean, return_std, episodes, step; null if not evaluated), step, seed, and the versions of
-cac_jax and jax that wrote it. Both files are written atomically (`cac_jax.io`).
+cac_jax and jax that wrote it, and arrays_sha256. Both files are written atomically and together
+(`cac_jax.io.atomic_write_files`: a full disk leaves the previous pair as it was).
 
 Loading rebuilds only the actor network from algo + algo_config (`actor_of`): no dataset is read,
 no trainer or critic is built. `Policy.act` is jitted once per policy (one compile per input shape:
@@ -41,7 +52,7 @@ import numpy as np
 from flax import serialization
 
 from cac_jax import networks, normalization
-from cac_jax.io import atomic_write_bytes, atomic_write_json
+from cac_jax.io import atomic_write_files
 
 FORMAT = "cac_jax-policy"
 FORMAT_VERSION = 1
@@ -189,13 +200,27 @@ def save_policy(path: str | os.PathLike, *, algo: str, algo_config, params, obs_
             "env": env, "env_version": env_version if env is not None else None, "gym_id": gym,
             "dataset": _jsonable(dataset), "score": _jsonable(score), "step": step, "seed": seed,
             "versions": _versions(), **(_jsonable(extra) or {})}
+    state = serialization.to_state_dict(host)
+    meta["arrays_sha256"] = arrays_digest(state, obs_mean, obs_std)
     blob = serialization.msgpack_serialize({
         "format": FORMAT, "format_version": FORMAT_VERSION, "meta_json": json.dumps(meta),
-        "params": serialization.to_state_dict(host), "obs_mean": obs_mean, "obs_std": obs_std})
-    atomic_write_bytes(path, blob)
-    atomic_write_json(side_car_path(path), {**meta, "policy_file": os.path.basename(path),
-                                            "policy_file_sha256": hashlib.sha256(blob).hexdigest()})
+        "params": state, "obs_mean": obs_mean, "obs_std": obs_std})
+    side_car = {**meta, "policy_file": os.path.basename(path), "policy_file_sha256": hashlib.sha256(blob).hexdigest()}
+    atomic_write_files({path: blob, side_car_path(path): (json.dumps(side_car, indent=2) + "\n").encode()})
     return path
+
+
+def arrays_digest(params_state_dict, obs_mean, obs_std) -> str:
+    """sha256 over the arrays a policy file stores: each params leaf (flax state dict, in the order of
+    its sorted key paths), then obs_mean and obs_std, each hashed as '<key>|<dtype.str>|<shape>\n'
+    followed by its bytes in C order."""
+    h = hashlib.sha256()
+    leaves = sorted((jax.tree_util.keystr(k), v) for k, v in jax.tree_util.tree_leaves_with_path(params_state_dict))
+    for key, value in leaves + [("obs_mean", obs_mean), ("obs_std", obs_std)]:
+        a = np.ascontiguousarray(np.asarray(value))
+        h.update(f"{key}|{a.dtype.str}|{','.join(map(str, a.shape))}\n".encode())
+        h.update(memoryview(a.reshape(-1).view(np.uint8)))
+    return h.hexdigest()
 
 
 def _versions() -> dict:
@@ -296,6 +321,7 @@ def read_policy_file(path: str | os.PathLike) -> dict:
     except FileNotFoundError:
         raise PolicyFileError(f"{path}: no such policy file (experiments.train writes "
                               f"<run_dir>/policies/seed<i>{SUFFIX}; experiments.export_policy exports one)") from None
+    side = _read_side_car(path, blob)  # a truncated or edited file is named as such before parsing
     try:
         raw = serialization.msgpack_restore(blob)
     except Exception as err:
@@ -324,8 +350,68 @@ def read_policy_file(path: str | os.PathLike) -> dict:
         if np.shape(meta[field]) != (meta["act_dim"],):
             raise PolicyFileError(f"{path}: metadata field {field!r} must have {meta['act_dim']} entries, "
                                   f"got {meta[field]!r}")
+    recorded = meta.get("arrays_sha256")  # absent in files written before it existed: not checked
+    if recorded is not None:
+        try:
+            actual = arrays_digest(raw["params"], raw["obs_mean"], raw["obs_std"])
+        except (TypeError, ValueError) as err:
+            raise PolicyFileError(f"{path}: its arrays cannot be read ({type(err).__name__}: {err})") from None
+        if actual != recorded:
+            raise PolicyFileError(f"{path}: its arrays are not the ones it was written with (their sha256 is "
+                                  f"{actual[:12]}..., the file records {str(recorded)[:12]}...): the file was "
+                                  f"changed or damaged after it was written; export the policy again")
+    _check_side_car_agrees(path, side, meta)
     return {"meta": meta, "params": raw["params"], "obs_mean": raw["obs_mean"], "obs_std": raw["obs_std"],
             "path": path}
+
+
+def _first_difference(a, b, prefix: str = "") -> Optional[str]:
+    """The dotted path of the first field where two JSON values differ, else None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in sorted(set(a) | set(b)):
+            if key not in a or key not in b:
+                return prefix + key
+            inner = _first_difference(a[key], b[key], f"{prefix}{key}.")
+            if inner is not None:
+                return inner
+        return None
+    return None if a == b else prefix.rstrip(".") or "(the whole value)"
+
+
+def _read_side_car(path: str, blob: bytes) -> Optional[dict]:
+    """The side-car beside `path` (None if there is none), checked to describe this very file: the
+    sha256 it records (if any) must be the file's. PolicyFileError otherwise."""
+    car = side_car_path(path)
+    if not os.path.exists(car):
+        return None
+    try:
+        with open(car) as f:
+            side = json.load(f)
+        if not isinstance(side, dict):
+            raise ValueError(f"a JSON {type(side).__name__}, not an object")
+    except (OSError, ValueError) as err:
+        raise PolicyFileError(f"{path}: its side-car {car} cannot be read ({type(err).__name__}: {err}); "
+                              f"move it away to load the policy file alone") from None
+    want = side.get("policy_file_sha256")
+    if want is not None:
+        actual = hashlib.sha256(blob).hexdigest()
+        if want != actual:
+            raise PolicyFileError(f"{path}: the file ({len(blob)} bytes, sha256 {actual[:12]}...) is not the one its "
+                                  f"side-car {car} was written with (sha256 {str(want)[:12]}...): it was truncated "
+                                  f"or changed after it was written, or the side-car belongs to another file")
+    return side
+
+
+def _check_side_car_agrees(path: str, side: Optional[dict], meta: dict) -> None:
+    """PolicyFileError unless the side-car's metadata is the file's own, field for field."""
+    if side is None:
+        return
+    own = {k: v for k, v in side.items() if k not in ("policy_file", "policy_file_sha256")}
+    field = _first_difference(json.loads(json.dumps(meta)), own)
+    if field is not None:
+        raise PolicyFileError(f"{path}: its side-car {side_car_path(path)} no longer agrees with the file: field "
+                              f"{field!r} differs (the side-car was edited, or belongs to another file); the "
+                              f"policy file's own metadata is what its arrays were trained with")
 
 
 def load_policy(path: str | os.PathLike) -> Policy:

@@ -52,8 +52,9 @@ def tiny_policy_file(path, env="hopper", seed=0, **kwargs):
     return str(path), params, mean, std
 
 
-def numpy_gaussian_mean_action(params, obs, mean, std):
-    """tanh of the Gaussian head's mean: Dense-ReLU-...-Dense in float64, first act_dim outputs."""
+def numpy_gaussian_head(params, obs, mean, std):
+    """The Gaussian head's (mean, log_std): Dense-ReLU-...-Dense in float64, the first act_dim
+    outputs and the next act_dim clipped to csac's [log_std_min, log_std_max]."""
     x = (np.asarray(obs, np.float64) - mean) / std
     layers = params["params"]
     names = sorted(layers, key=lambda n: int(n.split("_")[1]))
@@ -61,7 +62,13 @@ def numpy_gaussian_mean_action(params, obs, mean, std):
         x = x @ np.asarray(layers[name]["kernel"], np.float64) + np.asarray(layers[name]["bias"], np.float64)
         if i < len(names) - 1:
             x = np.maximum(x, 0.0)
-    return np.tanh(x[..., :ACT])
+    cfg = agents.get_config("csac")
+    return x[..., :ACT], np.clip(x[..., ACT:], cfg.log_std_min, cfg.log_std_max)
+
+
+def numpy_gaussian_mean_action(params, obs, mean, std):
+    """tanh of the Gaussian head's mean."""
+    return np.tanh(numpy_gaussian_head(params, obs, mean, std)[0])
 
 
 def test_every_algorithms_loaded_policy_is_its_agents_policy(tmp_path):
@@ -102,8 +109,12 @@ def test_act_is_a_numpy_forward_pass_mapped_onto_the_action_bounds(tmp_path):
     low, high = np.array([-2.0, 0.0, -0.5]), np.array([2.0, 1.0, 0.5])
     path2, *_ = tiny_policy_file(tmp_path / "bounds.msgpack", action_low=low, action_high=high)
     np.testing.assert_allclose(load_policy(path2).act(obs), low + (want + 1) / 2 * (high - low), atol=1e-5)
-    samples = np.stack([policy.act(obs[0], k, deterministic=False) for k in range(200)])
-    assert np.all(np.abs(samples) <= 1) and samples.std(0).min() > 0.1  # sampled, inside the bounds
+    # a sample is tanh(mean + exp(log_std) * eps), eps the standard normal draw of the key: computed here
+    head_mean, head_log_std = numpy_gaussian_head(jax.tree.map(np.asarray, params), obs[0], mean, std)
+    for k in range(5):
+        eps = np.asarray(jax.random.normal(jax.random.PRNGKey(k), (ACT,), jax.numpy.float32), np.float64)
+        np.testing.assert_allclose(policy.act(obs[0], k, deterministic=False),
+                                   np.tanh(head_mean + np.exp(head_log_std) * eps), atol=1e-5)
     np.testing.assert_array_equal(policy.act(obs[0], 7, deterministic=False),
                                   policy.act(obs[0], jax.random.PRNGKey(7), deterministic=False))
     meta = json.load(open(str(tmp_path / "p.json")))  # the side-car holds the same metadata
@@ -131,8 +142,12 @@ def test_bad_input_gets_one_message_naming_the_file(tmp_path):
         write("other.msgpack", {**raw, "format": "something-else"}): "expected a map with format='cac_jax-policy'",
         write("newer.msgpack", {**raw, "format_version": 99}): "format_version 99",
         write("no_std.msgpack", {k: v for k, v in raw.items() if k != "obs_std"}): "field 'obs_std' is missing",
-        write("wider.msgpack", {**raw, "params": serialization.to_state_dict(wider)}):
+        # other arrays under metadata without a digest (a file made by hand): the shapes are checked
+        write("wider.msgpack", {**raw, "params": serialization.to_state_dict(wider), "meta_json": json.dumps(
+            {k: v for k, v in json.loads(raw["meta_json"]).items() if k != "arrays_sha256"})}):
             r"do not fit the network.*Dense_0",
+        write("swapped.msgpack", {**raw, "params": serialization.to_state_dict(wider)}):
+            "its arrays are not the ones it was written with",
         str(tmp_path / "missing.msgpack"): "no such policy file",
     }
     for bad, message in cases.items():
@@ -143,6 +158,56 @@ def test_bad_input_gets_one_message_naming_the_file(tmp_path):
         save_policy(str(tmp_path / "x.msgpack"), algo="csac", algo_config=agents.get_config("csac", hidden=TINY),
                     params=wider, obs_dim=OBS, act_dim=ACT)
     assert not os.path.exists(tmp_path / "x.msgpack")
+
+
+def test_an_edited_or_truncated_policy_file_is_refused_in_one_line_naming_it(tmp_path):
+    """The file's arrays carry their digest (arrays_sha256, in the metadata and the side-car); the
+    side-car records the file's sha256 and the same metadata. Files written before the digest load."""
+    path, params, mean, std = tiny_policy_file(tmp_path / "good" / "p.msgpack")
+    car = path[:-len(".msgpack")] + ".json"
+    blob = open(path, "rb").read()
+    kernel = np.asarray(params["params"]["Dense_0"]["kernel"]).tobytes()
+    at = blob.find(kernel)
+    assert at > 0 and blob.find(kernel, at + 1) == -1  # the kernel's bytes, stored raw
+    flipped = bytearray(blob)
+    flipped[at + len(kernel) // 2] ^= 0x01  # one bit of one float: still a valid msgpack file
+    hidden_edited = {**json.load(open(car))}
+    hidden_edited["algo_config"] = {**hidden_edited["algo_config"], "hidden": [16, 16]}
+
+    def case(name, data, side_car):
+        folder = tmp_path / name
+        folder.mkdir()
+        (folder / "p.msgpack").write_bytes(bytes(data))
+        if side_car is not None:
+            (folder / "p.json").write_text(json.dumps(side_car))
+        return str(folder / "p.msgpack")
+
+    side = json.load(open(car))
+    cases = {
+        case("flipped", flipped, side): "is not the one its side-car .* was written with",
+        case("flipped-alone", flipped, None): "its arrays are not the ones it was written with",
+        case("truncated", blob[:len(blob) * 2 // 3], side): "truncated or changed after it was written",
+        case("truncated-alone", blob[:len(blob) * 2 // 3], None): "not a msgpack policy file",
+        case("hidden-edited", blob, hidden_edited): "side-car .* no longer agrees with the file: field "
+                                                    "'algo_config.hidden' differs",
+    }
+    for bad, words in cases.items():
+        with pytest.raises(PolicyFileError, match=words) as err:
+            load_policy(bad)
+        message = str(err.value)
+        assert message.startswith(bad) and "\n" not in message, message
+        with pytest.raises(PolicyFileError):
+            load_policy(bad[:-len(".msgpack")] + ".json")  # the side-car's path reads the same file
+    # a file written before arrays_sha256 existed (and its side-car of the time) loads and acts the same
+    raw = serialization.msgpack_restore(blob)
+    old_meta = {k: v for k, v in json.loads(raw["meta_json"]).items() if k != "arrays_sha256"}
+    old_blob = serialization.msgpack_serialize({**raw, "meta_json": json.dumps(old_meta)})
+    import hashlib
+    old = case("before-digests", old_blob, {**old_meta, "policy_file": "p.msgpack",
+                                            "policy_file_sha256": hashlib.sha256(old_blob).hexdigest()})
+    obs = np.random.default_rng(5).normal(size=(4, OBS))
+    np.testing.assert_array_equal(load_policy(old).act(obs), load_policy(path).act(obs))
+    assert "arrays_sha256" not in load_policy(old).meta and "arrays_sha256" in load_policy(path).meta
 
 
 # --- runs ----------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ import numpy as np
 from cac_jax.data.build import episode_ids_from_flags, make_dataset, renumber_episodes
 from cac_jax.data.validate import (ACTION_TOL, FLAG_KEYS, DatasetError, open_hdf5,
                                    validate_arrays)
+from cac_jax.io import DiskFull, free_bytes, is_disk_full
 from cac_jax.types import Dataset
 
 MAIN_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts")
@@ -120,7 +121,9 @@ def write_d4rl_hdf5(path, arrays: Mapping[str, Any], metadata: Mapping[str, Any]
     Atomic: the file is written under a temporary name in the same directory, fsynced, then moved
     over `path` with `os.replace` (and the directory fsynced). A crash or exception at any point
     leaves either the old file or no file under `path`, never a partial one; the temporary file is
-    removed on error (a hard kill may leave a '.<name>.*.tmp' file, never the final name).
+    removed on error (a hard kill may leave a '.<name>.*.tmp' file, never the final name). A full
+    disk raises `cac_jax.io.DiskFull`: one line naming `path`, about the bytes the arrays need and
+    the bytes free.
     """
     path = Path(path)
     flat = _flatten_arrays(arrays)
@@ -139,9 +142,12 @@ def write_d4rl_hdf5(path, arrays: Mapping[str, Any], metadata: Mapping[str, Any]
             _write_metadata(f, metadata or {})
         _fsync_path(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
+        if isinstance(err, Exception) and is_disk_full(err):  # one line, not HDF5's page of detail
+            needed = sum(np.asarray(v).nbytes for v in flat.values())
+            raise DiskFull(path, needed, free_bytes(path.parent), what="the dataset", about=True) from None
         raise
     _fsync_path(path.parent, directory=True)
     return path

@@ -26,6 +26,7 @@ import numpy as np
 from cac_jax.agents import sac
 from cac_jax.generation.blobs import params_blob
 from cac_jax.generation.rollout import MAX_EPISODE_STEPS
+from cac_jax.io import atomic_write_bytes, atomic_write_text
 from cac_jax.types import Transition
 
 
@@ -302,14 +303,17 @@ def save_snapshot(out_dir: Optional[str], steps: int, params, eval_return, secon
     if out_dir is None:
         return
     os.makedirs(out_dir, exist_ok=True)
-    blob = params_blob(params)
-    tmp = os.path.join(out_dir, f".snapshot_{steps:08d}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(blob)
-    os.replace(tmp, os.path.join(out_dir, f"snapshot_{steps:08d}.msgpack"))
-    with open(os.path.join(out_dir, "curve.csv"), "a") as f:
-        # the return at full precision: a resumed run reads its snapshots back from this file
-        f.write(f"{steps},{'' if eval_return is None else repr(float(eval_return))},{seconds:.1f}\n")
+    atomic_write_bytes(os.path.join(out_dir, f"snapshot_{steps:08d}.msgpack"), params_blob(params))
+    curve = os.path.join(out_dir, "curve.csv")
+    try:
+        with open(curve, "rb") as f:
+            old = f.read()
+    except FileNotFoundError:
+        old = b""
+    # the return at full precision: a resumed run reads its snapshots back from this file. The file
+    # is rewritten whole (atomically), so a full disk or a kill never leaves a torn last row
+    row = f"{steps},{'' if eval_return is None else repr(float(eval_return))},{seconds:.1f}\n"
+    atomic_write_bytes(curve, old + row.encode())
 
 
 # --- behavior training on the CPU (Gymnasium, C MuJoCo) ------------------------------------------
@@ -493,10 +497,7 @@ def _truncate_curve(out_dir: str, env_steps: int) -> None:
     """Drop the rows a stopped run wrote after its last checkpoint (the resumed run writes them again)."""
     earlier, rows = _curve_rows(out_dir)
     keep = earlier + [r for r in rows if int(r[0]) <= env_steps]
-    path = os.path.join(out_dir, "curve.csv")
-    with open(path + ".tmp", "w") as f:
-        f.writelines(",".join(r) + "\n" for r in keep)
-    os.replace(path + ".tmp", path)
+    atomic_write_text(os.path.join(out_dir, "curve.csv"), "".join(",".join(r) + "\n" for r in keep))
 
 
 def _snapshots_until(out_dir: str, env_steps: int) -> list:

@@ -7,7 +7,6 @@ was cut in) are counted apart, because a fragment's return is short by construct
 """
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import Optional
@@ -15,6 +14,7 @@ from typing import Optional
 import numpy as np
 
 from cac_jax.generation.rollout import MAX_EPISODE_STEPS
+from cac_jax.io import atomic_write_json
 
 
 def stream_ends(num_transitions: int, num_streams: int, offset: int = 0) -> np.ndarray:
@@ -121,12 +121,8 @@ def write_dataset(name: str, arrays: dict, recipe: dict, path: Optional[str] = N
 
 
 def write_json(path, obj) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
+    """`obj` as indented JSON, written atomically (a full disk: cac_jax.io.DiskFull, the old file intact)."""
+    atomic_write_json(path, obj, indent=2)
 
 
 def write_card_file(card: dict) -> None:

@@ -28,6 +28,8 @@ from typing import Optional
 
 import numpy as np
 
+from cac_jax.io import atomic_write_json, atomic_write_npz
+
 STATE_DIR = "state"
 LATEST = "latest.json"
 
@@ -37,21 +39,11 @@ def state_dir(out_dir: str) -> str:
 
 
 def _atomic_npz(path: str, arrays: dict) -> None:
-    tmp = path + f".{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_npz(path, arrays)  # a full disk: cac_jax.io.DiskFull, the previous file intact
 
 
 def _atomic_json(path: str, obj) -> None:
-    tmp = path + f".{os.getpid()}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(path, obj, indent=1)
 
 
 def clear(out_dir: str) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 
 from cac_jax.agents import sac
 from cac_jax.generation.blobs import params_blob
+from cac_jax.io import atomic_write_files
 
 POLICIES_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))),
                             "datasets", "policies")
@@ -41,13 +42,10 @@ def save_policy(path: str, params, info: dict) -> str:
     """Write actor params (msgpack) and a JSON side-car; returns the params' sha256."""
     os.makedirs(os.path.dirname(path), exist_ok=True)
     blob = params_blob(params)
-    tmp = path + ".tmp"
-    with open(tmp, "wb") as f:
-        f.write(blob)
-    os.replace(tmp, path)
     digest = hashlib.sha256(blob).hexdigest()
-    with open(path.replace(".msgpack", ".json"), "w") as f:
-        json.dump({**info, "sha256": digest}, f, indent=2)
+    # both files or neither (a full disk: cac_jax.io.DiskFull, the previous pair intact)
+    atomic_write_files({path: blob, path.replace(".msgpack", ".json"):
+                        json.dumps({**info, "sha256": digest}, indent=2).encode()})
     return digest
 
 

@@ -50,7 +50,10 @@ import hashlib
 import json
 import logging
 import os
+import shutil
 import sys
+import threading
+import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple, Optional
@@ -59,7 +62,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from cac_jax.io import atomic_write_json
+from cac_jax.io import DiskFull, atomic_write_json, free_bytes, is_disk_full
 
 UNREADABLE_SUFFIX = ".unreadable"
 DIGESTS_DIR = "digests"  # <directory>/digests/<step>.json: the content digest of each saved step
@@ -233,6 +236,16 @@ def _draining_event_loops():
             asyncio.set_event_loop_policy(inner)
 
 
+def _join_orbax_threads(timeout: float = DRAIN_TIMEOUT_S) -> None:
+    """Wait for orbax's own worker threads of a failed save (each logs its exception with a
+    traceback when it ends; `wait_until_finished` raises the first one while the others still run).
+    Orbax's long-lived event loop thread is a plain threading.Thread and is not waited for."""
+    deadline = time.monotonic() + timeout
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and type(thread).__module__.startswith("orbax."):
+            thread.join(max(0.0, deadline - time.monotonic()))
+
+
 @contextlib.contextmanager
 def _quiet_loggers():
     """Orbax and tensorstore log a failed read (an error line, a page of spec, asyncio's 'Event
@@ -288,19 +301,72 @@ class Checkpointer:
 
     def save(self, step: int, state) -> None:
         """Save `state` as step `step`: its content digest first, then orbax's atomic write, then
-        the digest of the files orbax wrote (added to the same record)."""
+        the digest of the files orbax wrote (added to the same record).
+
+        A save that fails leaves no trace: orbax's temporary directory and the step's digest record
+        are removed and the earlier checkpoints are as they were. A full disk raises DiskFull, one
+        line naming the step's directory, about the bytes it needs (the newest checkpoint's size on
+        disk, else the state's) and the bytes free. Orbax's writer tasks are drained and their logs
+        kept off the console while the save runs (the exception says what went wrong)."""
         step = int(step)
         new = step not in self.all_steps()  # orbax skips an existing step; its digest must stay
-        if new:
-            os.makedirs(os.path.join(self.directory, DIGESTS_DIR), exist_ok=True)
-            entry = {"scheme": DIGEST_SCHEME, "step": step, "leaves": state_digest(state)}
-            atomic_write_json(self.digest_path(step), entry, indent=0)
-        self._manager.save(step, args=ocp.args.StandardSave(state))
-        self._manager.wait_until_finished()
-        if new and step in self.all_steps():
-            entry["files"] = files_digest(self.step_path(step))
-            atomic_write_json(self.digest_path(step), entry, indent=0)
+        try:
+            if new:
+                os.makedirs(os.path.join(self.directory, DIGESTS_DIR), exist_ok=True)
+                entry = {"scheme": DIGEST_SCHEME, "step": step, "leaves": state_digest(state)}
+                atomic_write_json(self.digest_path(step), entry, indent=0)
+            with _quiet_loggers(), _quiet_unraisable(), _draining_event_loops():
+                try:
+                    self._manager.save(step, args=ocp.args.StandardSave(state))
+                    self._manager.wait_until_finished()
+                except Exception:
+                    _join_orbax_threads()  # the first failure is raised while others still log theirs
+                    raise
+            if new and step in self.all_steps():
+                entry["files"] = files_digest(self.step_path(step))
+                atomic_write_json(self.digest_path(step), entry, indent=0)
+        except Exception as err:
+            committed = self._discard_failed_save(step) if new else True
+            if not is_disk_full(err):
+                raise
+            earlier = [s for s in self.all_steps() if s != step]
+            if committed:
+                kept = f"the checkpoint of update {step} is complete, but the record of its files is not written"
+            elif earlier:
+                kept = (f"the checkpoint of update {earlier[-1]} (the newest) is intact and nothing "
+                        f"half-written is left")
+            else:
+                kept = "no checkpoint had been written before, and nothing half-written is left"
+            needed = self._step_bytes(earlier[-1]) if earlier else None
+            needed = needed or sum(int(np.prod(x.shape)) * np.dtype(x.dtype).itemsize
+                                   for x in jax.tree.leaves(state))
+            raise DiskFull(self.step_path(step), needed, free_bytes(self.directory), what="the checkpoint",
+                           about=True, kept=kept) from None
         self._prune_digests()
+
+    def _discard_failed_save(self, step: int) -> bool:
+        """After a failed save of a new step: remove orbax's temporary directory of it and, unless
+        the step was committed, its digest record. Returns whether the step was committed."""
+        with contextlib.suppress(Exception):
+            self._manager.reload()
+        committed = os.path.isdir(self.step_path(step)) and step in self.all_steps()
+        prefix = f"{step}."
+        for name in os.listdir(self.directory) if os.path.isdir(self.directory) else []:
+            if name.startswith(prefix) and "orbax-checkpoint-tmp" in name:
+                shutil.rmtree(os.path.join(self.directory, name), ignore_errors=True)
+        if not committed:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.digest_path(step))
+        return committed
+
+    def _step_bytes(self, step: int) -> int:
+        """The bytes checkpoint `step` takes on disk."""
+        total = 0
+        for root, _, names in os.walk(self.step_path(step)):
+            for name in names:
+                with contextlib.suppress(OSError):
+                    total += os.path.getsize(os.path.join(root, name))
+        return total
 
     def _prune_digests(self) -> None:
         """Drop the digests of steps orbax's retention deleted."""
