@@ -5,6 +5,18 @@ throughput, and what compiling the whole run into one `lax.scan` buys over a Pyt
     python -m experiments.bench --quick          # small and fast (CPU, smoke runs)
     python -m experiments.bench --out results/bench.json --md results/bench.md
     python -m experiments.bench --render a.json,b.json --out all.json --md all.md   # merge split runs
+    python -m experiments.bench --matrix --algos rebrac,iql --seeds 4,16 --batch recommended \
+        --levers unroll=4,precision=bfloat16 --lever-algos rebrac --lever-seeds 4   # levers vs baseline
+
+--matrix (the speed stage, experiments/queues/speed.sh bench): every training measurement (each
+algorithm at each --seeds count, then each --levers lever for --lever-algos at --lever-seeds) is
+lowered first, all are compiled together in a pool of --compile-workers threads, then each is timed
+alone on an idle host (compiles would steal the CPU a GPU while loop needs). A lever's entry is
+"<algo> [<lever>]" in train (e.g. "rebrac [unroll=4]"), beside the baseline "<algo>", and the report
+gives its ratio to the baseline. --variant LABEL tags every entry "<algo> [LABEL]" (a lever set
+outside the process, e.g. XLA_FLAGS). --batch sets the per-algorithm batch ("recommended": the
+agent module's RECOMMENDED_BATCH_SIZE, 1024 for rebrac and csac-rebrac, else 256; or
+"rebrac=1024,iql=256"), --algo-steps the per-algorithm updates per timed call.
 
 What is measured (every timing: warm-up call excluded, `jax.block_until_ready`, median of
 `--repeats` calls):
@@ -33,17 +45,20 @@ as JSON, optionally to --md as a Markdown table, and printed with PASS/MISS agai
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import datetime
 import json
 import os
 import sys
+import time
 
 import jax
 
 from cac_jax.agents import available, make_agent
 from cac_jax.lab.bench_report import check_targets, merge_results, tables
 from cac_jax.lab.benchmarks import (ACT_DIM, CALIB_FRACTION, FULL_STEPS, OBS_DIM, bench_compile, bench_env_steps,
-                                bench_eval, bench_python_loop, bench_train, synthetic_data)
+                                    bench_eval, bench_python_loop, bench_train, prepare_train,
+                                    recommended_batch_size, synthetic_data, time_prepared)
 from cac_jax.lab.timing import Clock, device_info, fit_steps
 
 # Algorithms first in this order (those with targets), then the rest of the registry.
@@ -77,6 +92,19 @@ def parse_args(argv=None):
     p.add_argument("--budget-s", type=float, default=None,
                    help="stop starting new measurements after this many seconds (the rest is marked skipped)")
     p.add_argument("--unroll", type=int, default=1, help="updates per compiled loop iteration (TrainConfig.unroll)")
+    p.add_argument("--matrix", action="store_true",
+                   help="train measurements lowered, compiled in parallel, then timed one by one; levers")
+    p.add_argument("--batch", default=None,
+                   help="per-algorithm batch: 'recommended' or name=N,... (default 256 for every algorithm)")
+    p.add_argument("--algo-steps", default="", help="per-algorithm updates per timed call: name=N,...")
+    p.add_argument("--precision", default=None,
+                   help="jax.default_matmul_precision for every measurement (default: JAX's default)")
+    p.add_argument("--levers", default="",
+                   help="--matrix: comma-separated unroll=N / precision=P, each measured beside the baseline")
+    p.add_argument("--lever-algos", default=None, help="--matrix: algorithms the levers run on (default all)")
+    p.add_argument("--lever-seeds", default=None, help="--matrix: seed counts the levers run at (default --seeds)")
+    p.add_argument("--variant", default=None, help="tag every train entry '<algo> [VARIANT]' (e.g. the XLA flags)")
+    p.add_argument("--compile-workers", type=int, default=4, help="--matrix: programs compiled at once")
     p.add_argument("--out", default=None, help="JSON output path (default results/bench.json)")
     p.add_argument("--md", default=None, help="also write the Markdown tables here")
     p.add_argument("--render", default=None, metavar="JSON[,JSON...]",
@@ -106,9 +134,70 @@ def parse_args(argv=None):
     unknown = args.skip - {"train", "compile", "loop", "eval", "envs"}
     if unknown:
         p.error(f"unknown --skip part(s) {sorted(unknown)}")
-    if args.steps % 50 or (args.steps > 1000 and args.steps % 1000):
-        p.error("--steps must be a multiple of 50 (and of 1000 above 1000)")
+    args.algo_steps = parse_assignments(p, args.algo_steps, int, "--algo-steps")
+    for steps in [args.steps, *args.algo_steps.values()]:
+        if steps % 50 or (steps > 1000 and steps % 1000):
+            p.error("--steps / --algo-steps must be multiples of 50 (and of 1000 above 1000)")
+    if args.batch not in (None, "recommended"):
+        args.batch = parse_assignments(p, args.batch, int, "--batch")
+    args.levers = parse_levers(p, args.levers)
+    args.lever_seeds = [int(s) for s in args.lever_seeds.split(",")] if args.lever_seeds else args.seeds
+    if args.levers and not args.matrix:
+        p.error("--levers needs --matrix")
     return args
+
+
+def parse_assignments(p, text: str, cast, flag: str) -> dict:
+    out = {}
+    for item in filter(None, text.split(",")):
+        name, sep, value = item.partition("=")
+        try:
+            out[name.strip()] = cast(value)
+        except ValueError:
+            sep = ""
+        if not sep:
+            p.error(f"{flag}: expected name=value, got {item!r}")
+    return out
+
+
+LEVER_KEYS = {"unroll": int, "precision": str}
+PRECISIONS = ("default", "float32", "tensorfloat32", "bfloat16", "highest", "high")
+
+
+def parse_levers(p, text: str) -> list:
+    """'unroll=4,precision=bfloat16' -> [{'unroll': 4}, {'precision': 'bfloat16'}]."""
+    levers = []
+    for item in filter(None, text.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or key not in LEVER_KEYS:
+            p.error(f"--levers: expected unroll=N or precision=P, got {item!r}")
+        try:
+            value = LEVER_KEYS[key](value)
+        except ValueError:
+            p.error(f"--levers: bad value in {item!r}")
+        if key == "precision" and value not in PRECISIONS:
+            p.error(f"--levers: precision must be one of {PRECISIONS}, got {value!r}")
+        if key == "unroll" and value < 1:
+            p.error(f"--levers: unroll must be >= 1, got {value}")
+        levers.append({key: value})
+    return levers
+
+
+def batch_for(args, name: str) -> int:
+    if args.batch is None:
+        return 256
+    if args.batch == "recommended":
+        return recommended_batch_size(name)
+    return args.batch.get(name, 256)
+
+
+def lever_label(lever: dict) -> str:
+    return ",".join(f"{k}={v}" for k, v in lever.items())
+
+
+def entry_name(args, name: str, lever: dict) -> str:
+    tags = [t for t in (args.variant, lever_label(lever)) if t]
+    return f"{name} [{' '.join(tags)}]" if tags else name
 
 
 def write_text(path: str, content: str):
@@ -139,6 +228,9 @@ def new_results(args, names) -> dict:
                      "loop_steps": args.loop_steps, "eval_episodes": args.eval_episodes,
                      "eval_max_steps": args.eval_max_steps, "gen_envs": args.gen_envs,
                      "gen_steps": args.gen_steps, "max_call_s": args.max_call_s, "unroll": args.unroll,
+                     "batch": args.batch if args.batch is not None else 256, "algo_steps": args.algo_steps,
+                     "precision": args.precision or "default", "levers": args.levers, "variant": args.variant,
+                     "matrix": args.matrix, "compile_workers": args.compile_workers,
                      "argv": sys.argv[1:]},
         "train": {}, "compile": {}, "python_loop": {}, "eval": {}, "env_steps": None, "notes": []}
     if results["device"]["platform"] == "cpu":
@@ -188,7 +280,7 @@ def run_train(session: Session, name: str, agent, data, per_runs: dict):
             continue
         m = session.attempt(f"{name} x{num_runs}",
                             lambda: bench_train(agent, data, num_runs, steps, args.repeats, args.max_call_s,
-                                                args.unroll))
+                                                args.unroll, batch_for(args, name), args.precision))
         if num_runs == 1 and "updates_per_s_total" in m:
             rate1 = m["updates_per_s_total"]
         per_runs[str(num_runs)] = m
@@ -197,6 +289,82 @@ def run_train(session: Session, name: str, agent, data, per_runs: dict):
                       f"{m['updates_per_s_per_seed']:,.0f} per seed ({m['steps']} steps, "
                       f"compile {m['compile_s']:.1f}s)")
         session.save()
+
+
+def run_matrix(session: Session, names, data):
+    """--matrix: lower every training measurement, compile them all in a thread pool, then time
+    each one alone (warm-up excluded, median of --repeats), saving after each."""
+    args, clock, results = session.args, session.clock, session.results
+    specs = [(name, runs, {}) for name in names for runs in args.seeds]
+    lever_algos = names if args.lever_algos is None else [n for n in args.lever_algos.split(",") if n]
+    specs += [(name, runs, lever) for lever in args.levers for name in lever_algos for runs in args.lever_seeds]
+    agents, prepared = {}, []
+    for name, runs, lever in specs:
+        key = entry_name(args, name, lever)
+        per_runs = results["train"].setdefault(key, {})
+
+        def prepare():
+            if name not in agents:
+                agents[name] = make_agent(name, OBS_DIM, ACT_DIM)
+            return prepare_train(agents[name], data, runs, args.algo_steps.get(name, args.steps),
+                                 lever.get("unroll", args.unroll), batch_for(args, name),
+                                 lever.get("precision", args.precision))
+
+        p = session.attempt(f"{key} x{runs} lower", prepare)
+        if "lowered" in p:
+            prepared.append((key, runs, p))
+        else:
+            per_runs[str(runs)] = p
+    session.save()
+    clock.log(f"lowered {len(prepared)} programs; compiling with {args.compile_workers} workers")
+
+    def compile_one(p):
+        start = time.perf_counter()
+        compiled = p["lowered"].compile()
+        return compiled, time.perf_counter() - start
+
+    # Waves of --compile-workers programs: a wave compiles at once, then its programs are timed one
+    # by one on an idle host (results saved after each), then the next wave compiles.
+    workers = max(1, args.compile_workers)
+    results["compile_all_s"] = 0.0
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        for first in range(0, len(prepared), workers):
+            wave = prepared[first:first + workers]
+            if clock.over_budget():
+                for key, runs, p in wave:
+                    results["train"][key][str(runs)] = {"skipped": "time budget"}
+                clock.log(f"{len(wave)} programs skipped (time budget)")
+                session.save()
+                continue
+            start = time.perf_counter()
+            futures = [pool.submit(compile_one, p) for _, _, p in wave]
+            concurrent.futures.wait(futures)
+            wave_s = time.perf_counter() - start
+            results["compile_all_s"] += wave_s
+            clock.log(f"compiled {len(wave)} programs at once in {wave_s:.1f}s")
+            for (key, runs, p), future in zip(wave, futures):
+                time_one(session, key, runs, p, future, len(wave))
+
+
+def time_one(session: Session, key: str, runs: int, p: dict, future, concurrent_compiles: int):
+    args, clock, results = session.args, session.clock, session.results
+    try:
+        compiled, compile_s = future.result()
+    except Exception as error:
+        clock.log(f"{key} x{runs}: compile ERROR {type(error).__name__}: {error}")
+        results["train"][key][str(runs)] = {"error": f"compile: {type(error).__name__}: {error}"}
+        session.save()
+        return
+    m = session.attempt(f"{key} x{runs}", lambda: time_prepared(p, compiled, args.repeats, args.max_call_s))
+    m.update(compile_s=compile_s, compiled_concurrently=concurrent_compiles, xla_flags=os.environ.get("XLA_FLAGS", ""))
+    results["train"][key][str(runs)] = m
+    if "updates_per_s_total" in m:
+        clock.log(f"{key} x{runs}: {m['updates_per_s_total']:,.0f} updates/s total, "
+                  f"{m['updates_per_s_per_seed']:,.0f} per seed ({m['steps']} steps, batch {m['batch_size']}, "
+                  f"unroll {m['unroll']}, precision {m['precision']}, median {m['median_s']:.2f}s, "
+                  f"compile {compile_s:.1f}s)")
+    p.pop("lowered", None)
+    session.save()
 
 
 def run_compile(session: Session, name: str, agent, data):
@@ -280,6 +448,17 @@ def main(argv=None):
     session = Session(args, results, clock)
     data = synthetic_data(args.rows, jax.random.PRNGKey(0))
     clock.log(f"dataset: train {data.train.size:,} rows, calibration {data.calib.size:,} rows")
+    if args.matrix:
+        if "train" not in args.skip:
+            run_matrix(session, names, data)
+        if "eval" not in args.skip:
+            run_eval(session)
+        if "envs" not in args.skip:
+            run_env_steps(session)
+        for name in names:
+            if "compile" not in args.skip:
+                run_compile(session, name, make_agent(name, OBS_DIM, ACT_DIM), data)
+        return finish(session, clock)
 
     # The algorithms with targets first, then evaluation and env throughput, then the rest, so a
     # --budget-s cut-off drops the least important measurements.
@@ -294,6 +473,11 @@ def main(argv=None):
         if name not in first:
             run_algorithm(session, name, data)
 
+    return finish(session, clock)
+
+
+def finish(session: Session, clock: Clock) -> dict:
+    args, results = session.args, session.results
     results["total_s"] = clock.elapsed()
     session.save()
     print()

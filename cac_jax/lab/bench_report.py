@@ -12,15 +12,39 @@ TARGETS = [
     ("cql updates/s, 1 seed", ("train", "cql", 1, "updates_per_s_total"), ">=", 3_000),
     ("compile of the 100k-step program (s)", ("compile", "*", "total_s"), "<", 60),
     ("1,000-episode MJX hopper eval (s, warm)", ("eval", "1000", "warm_s"), "<", 30),
+    # issue 34: per seed at 4 seeds (the exact registry name, the baseline entry), and 16 seeds'
+    # wall time for the same updates over 4 seeds'.
+    ("rebrac updates/s per seed, 4 seeds", ("train=", "rebrac", 4, "updates_per_s_per_seed"), ">=", 2_500),
+    ("csac-rebrac updates/s per seed, 4 seeds", ("train=", "csac-rebrac", 4, "updates_per_s_per_seed"), ">=", 1_500),
+    ("iql updates/s per seed, 4 seeds", ("train=", "iql", 4, "updates_per_s_per_seed"), ">=", 5_000),
+    ("td3bc updates/s per seed, 4 seeds", ("train=", "td3bc", 4, "updates_per_s_per_seed"), ">=", 5_000),
+    ("rebrac wall time 16 seeds / 4 seeds", ("scaling", "rebrac", 4, 16), "<=", 1.5),
+    ("csac-rebrac wall time 16 seeds / 4 seeds", ("scaling", "csac-rebrac", 4, 16), "<=", 1.5),
+    ("iql wall time 16 seeds / 4 seeds", ("scaling", "iql", 4, 16), "<=", 1.5),
+    ("td3bc wall time 16 seeds / 4 seeds", ("scaling", "td3bc", 4, 16), "<=", 1.5),
 ]
+
+
+def wall_ratio(per_runs: dict, small: int, large: int):
+    """Wall time for the same updates per seed at `large` seeds over `small` seeds (per-seed rates)."""
+    a = per_runs.get(str(small), {}).get("updates_per_s_per_seed")
+    b = per_runs.get(str(large), {}).get("updates_per_s_per_seed")
+    return a / b if a and b else None
 
 
 def _lookup(results, path):
     section, *rest = path
+    if section == "train=":
+        algo, runs, field = rest
+        return None, results.get("train", {}).get(algo, {}).get(str(runs), {}).get(field)
+    if section == "scaling":
+        algo, small, large = rest
+        return None, wall_ratio(results.get("train", {}).get(algo, {}), small, large)
     node = results.get(section, {})
     if section == "train":
         algo, runs, field = rest
-        names = [n for n in node if n == algo or n.startswith(algo + "-")]  # "cql" -> cql-tuned first
+        names = [n for n in node if n == algo or n.startswith(algo + "-")  # "cql" -> cql-tuned first
+                 and "[" not in n and not n.startswith(algo + "-rebrac")]
         names.sort(key=lambda n: (n != algo, n != algo + "-tuned", n))
         for name in names:
             value = node[name].get(str(runs), {}).get(field)
@@ -48,7 +72,7 @@ def check_targets(results) -> list:
         if value is None:
             status = "n/a"
         else:
-            ok = value >= threshold if op == ">=" else value < threshold
+            ok = value >= threshold if op == ">=" else value <= threshold if op == "<=" else value < threshold
             status = "PASS" if ok else "MISS"
         rows.append({"target": label, "threshold": f"{op} {threshold:,}", "value": value, "status": status,
                      "which": name})
@@ -113,26 +137,82 @@ def tables(results) -> str:
     elif isinstance(env, dict):
         lines.append(f"| MJX hopper env steps | {env.get('skipped') or env.get('error')} | | |")
     lines.append("")
+    levers = lever_rows(results)
+    if levers:
+        lines.append("| lever (vs the baseline, same job) | seeds | updates/s per seed | baseline | ratio |")
+        lines.append("|---|---|---|---|---|")
+        for row in levers:
+            lines.append(f"| {row['entry']} | {row['seeds']} | {_fmt(row['per_seed'])} | {_fmt(row['baseline'])} | "
+                         f"{_fmt(row['ratio'], 2)} |")
+        lines.append("")
+    profiles = results.get("profile", {})
+    if profiles:
+        lines.append("| profile (one traced call) | us/update wall | kernels/update | device busy us/update | "
+                     "gaps us/update | busy |")
+        lines.append("|---|---|---|---|---|---|")
+        for key, prof in profiles.items():
+            if "wall_us_per_update" not in prof:
+                lines.append(f"| {key} | {prof.get('error', 'n/a')} | | | | |")
+                continue
+            lines.append(f"| {key} | {_fmt(prof['wall_us_per_update'], 1)} | {_fmt(prof['kernels_per_update'], 1)} | "
+                         f"{_fmt(prof['busy_us_per_update'], 1)} | "
+                         f"{_fmt(prof['wall_us_per_update'] - prof['busy_us_per_update'], 1)} | "
+                         f"{_fmt(100 * (prof.get('device_busy_fraction') or 0), 0)}% |")
+        lines.append("")
     lines.append("| GPU target | threshold | measured | status |")
     lines.append("|---|---|---|---|")
     for row in results.get("targets", []):
         which = f" ({row['which']})" if row["which"] else ""
-        lines.append(f"| {row['target']}{which} | {row['threshold']} | {_fmt(row['value'], 1)} | {row['status']} |")
+        lines.append(f"| {row['target']}{which} | {row['threshold']} | {_fmt(row['value'], 2 if row['value'] is not None and row['value'] < 10 else 1)} | {row['status']} |")
     for note in results.get("notes", []):
         lines.append(f"\nNote: {note}")
     return "\n".join(lines) + "\n"
+
+
+def lever_rows(results) -> list:
+    """Every "<algo> [<lever>]" train entry beside its baseline "<algo>" at the same seed count."""
+    rows = []
+    train = results.get("train", {})
+    for key, per_runs in train.items():
+        if " [" not in key or not isinstance(per_runs, dict):
+            continue
+        base = train.get(key.split(" [")[0], {})
+        for runs, m in per_runs.items():
+            if not isinstance(m, dict):
+                continue
+            value = m.get("updates_per_s_per_seed")
+            ref = base.get(runs, {}).get("updates_per_s_per_seed") if isinstance(base, dict) else None
+            rows.append({"entry": key, "seeds": int(runs), "per_seed": value, "baseline": ref,
+                         "ratio": value / ref if value and ref else None,
+                         "status": None if value else (m.get("error") or m.get("skipped"))})
+    return rows
+
+
+def is_profile(result: dict) -> bool:
+    return "profiles" in result or "top_kernels" in result
+
+
+def add_profiles(merged: dict, result: dict):
+    for prof in result.get("profiles", [result] if "top_kernels" in result else []):
+        key = f"{prof.get('algo')} x{prof.get('seeds')}" + (f" unroll {prof['unroll']}" if prof.get("unroll", 1) != 1 else "")
+        merged.setdefault("profile", {})[key] = prof
 
 
 def merge_results(paths) -> dict:
     """One result dict from several bench JSONs (runs split to fit a time limit): per-algorithm
     sections are united (a later file wins for the same entry), seeds and notes are united, and
     the targets are recomputed. Files from different device kinds get a note saying so."""
-    runs = []
+    runs, profiles, flags = [], [], {}
     for path in paths:
         with open(path) as f:
-            runs.append(json.load(f))
+            result = json.load(f)
+        (profiles if is_profile(result) else runs).append(result)
+        flags[path] = result.get("device", {}).get("xla_flags", "")
     merged = json.loads(json.dumps(runs[0]))
     merged["merged_from"] = list(paths)
+    merged["xla_flags_by_file"] = flags
+    for prof in profiles:
+        add_profiles(merged, prof)
     for other in runs[1:]:
         for section in ("train", "compile", "python_loop", "eval"):
             for name, value in other.get(section, {}).items():

@@ -4,6 +4,7 @@ Python loop, MJX evaluation and vmapped env throughput. Each returns a dict of p
 `experiments.bench` (the CLI) schedules them, records errors and writes the tables."""
 from __future__ import annotations
 
+import contextlib
 import time
 
 import jax
@@ -40,11 +41,66 @@ def synthetic_data(num_rows: int, key) -> OfflineData:
     return jax.block_until_ready(OfflineData(train, calib))
 
 
-def train_config(steps: int, unroll: int = 1) -> TrainConfig:
-    """Table 4's batch 256 and calibration every 50 updates; metric blocks of 1000 updates as in
-    the default run (or one block for short runs); `unroll` updates per compiled loop iteration."""
+def train_config(steps: int, unroll: int = 1, batch_size: int = 256) -> TrainConfig:
+    """Table 4's batch 256 (or `batch_size`) and calibration every 50 updates; metric blocks of 1000
+    updates as in the default run (or one block for short runs); `unroll` updates per compiled loop
+    iteration."""
     log_every = 1000 if steps % 1000 == 0 else steps
-    return TrainConfig(steps=steps, batch_size=256, calib_every=50, log_every=log_every, unroll=unroll).validate()
+    return TrainConfig(steps=steps, batch_size=batch_size, calib_every=50, log_every=log_every,
+                       unroll=unroll).validate()
+
+
+def recommended_batch_size(name: str, default: int = 256) -> int:
+    """The batch an agent's module recommends (RECOMMENDED_BATCH_SIZE: rebrac, csac-rebrac: 1024),
+    else `default` (Table 4's 256)."""
+    import importlib
+
+    module = name.replace("-", "_")
+    try:
+        mod = importlib.import_module(f"cac_jax.agents.{module}")
+    except ImportError:
+        return default
+    return int(getattr(mod, "RECOMMENDED_BATCH_SIZE", default))
+
+
+def precision_scope(precision):
+    """`jax.default_matmul_precision(precision)` around tracing (None: JAX's default, untouched).
+    The precision is fixed into the lowered program's dots, so only lowering needs the scope."""
+    if precision in (None, "", "default"):
+        return contextlib.nullcontext()
+    return jax.default_matmul_precision(precision)
+
+
+def prepare_train(agent, data, num_runs: int, steps: int, unroll: int = 1, batch_size: int = 256,
+                  precision=None) -> dict:
+    """The sweep of `bench_train`, placed and lowered (not compiled): compile it (in a thread pool,
+    several at once) with `prepared["lowered"].compile()` and time it with `time_prepared`."""
+    sweep = sharding.make_sweep(make_train(agent, train_config(steps, unroll, batch_size)), num_runs,
+                                sweep_devices(num_runs))
+    placed = sweep.place(sharding.seed_keys(range(num_runs)), data)
+    start = time.perf_counter()
+    with precision_scope(precision):
+        lowered = sweep.lower(*placed)
+    return {"sweep": sweep, "placed": placed, "lowered": lowered, "lower_s": time.perf_counter() - start,
+            "steps": steps, "num_runs": num_runs, "unroll": unroll, "batch_size": batch_size,
+            "precision": precision or "default"}
+
+
+def time_prepared(prepared: dict, compiled, repeats: int, max_call_s=None) -> dict:
+    """Warm-up call (excluded), then the median of `repeats` blocked calls of a compiled sweep."""
+    placed, steps, num_runs = prepared["placed"], prepared["steps"], prepared["num_runs"]
+    start = time.perf_counter()
+    jax.block_until_ready(compiled(*placed))  # warm-up
+    warmup_s = time.perf_counter() - start
+    if max_call_s is not None and warmup_s > max_call_s:
+        repeats = 1
+    median, times = timed(lambda: compiled(*placed), repeats)
+    sweep = prepared["sweep"]
+    return {"steps": steps, "num_runs": num_runs, "num_devices": sweep.num_devices,
+            "num_padded": sweep.num_padded, "batch_size": prepared["batch_size"], "unroll": prepared["unroll"],
+            "precision": prepared["precision"], "median_s": median, "times_s": times, "warmup_s": warmup_s,
+            "lower_s": prepared["lower_s"], "updates_per_s_total": num_runs * steps / median,
+            "updates_per_s_per_seed": steps / median}
 
 
 def sweep_devices(num_runs: int):
@@ -53,24 +109,17 @@ def sweep_devices(num_runs: int):
     return devices if num_runs >= len(devices) else devices[:1]
 
 
-def bench_train(agent, data, num_runs: int, steps: int, repeats: int, max_call_s=None, unroll: int = 1) -> dict:
+def bench_train(agent, data, num_runs: int, steps: int, repeats: int, max_call_s=None, unroll: int = 1,
+                batch_size: int = 256, precision=None) -> dict:
     """updates/s of the scanned, vmapped, sharded training program. When the warm-up call took
     longer than `max_call_s`, a single timed call is made (slow algorithms on a CPU)."""
-    sweep = sharding.make_sweep(make_train(agent, train_config(steps, unroll)), num_runs, sweep_devices(num_runs))
-    placed = sweep.place(sharding.seed_keys(range(num_runs)), data)
+    prepared = prepare_train(agent, data, num_runs, steps, unroll, batch_size, precision)
     start = time.perf_counter()
-    compiled = sweep.lower(*placed).compile()
+    compiled = prepared["lowered"].compile()
     compile_s = time.perf_counter() - start
-    start = time.perf_counter()
-    jax.block_until_ready(compiled(*placed))  # warm-up
-    warmup_s = time.perf_counter() - start
-    if max_call_s is not None and warmup_s > max_call_s:
-        repeats = 1
-    median, times = timed(lambda: compiled(*placed), repeats)
-    return {"steps": steps, "num_runs": num_runs, "num_devices": sweep.num_devices,
-            "num_padded": sweep.num_padded, "median_s": median, "times_s": times, "warmup_s": warmup_s,
-            "compile_s": compile_s, "updates_per_s_total": num_runs * steps / median,
-            "updates_per_s_per_seed": steps / median}
+    m = time_prepared(prepared, compiled, repeats, max_call_s)
+    m["compile_s"] = compile_s
+    return m
 
 
 def bench_compile(agent, data, unroll: int = 1) -> dict:

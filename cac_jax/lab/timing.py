@@ -62,6 +62,20 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def git_commit() -> str:
+    """`git rev-parse HEAD` of the working directory, else $CAC_GIT_COMMIT (a copy without .git),
+    else "unknown"."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        if out.returncode == 0 and out.stdout.strip():
+            return out.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return os.environ.get("CAC_GIT_COMMIT") or "unknown"
+
+
 def device_info() -> dict:
     """The device, software versions, host CPU and XLA settings a timing was taken with."""
     device = jax.devices()[0]
@@ -71,4 +85,6 @@ def device_info() -> dict:
             "num_devices": jax.device_count(), "num_local_devices": jax.local_device_count(),
             "jax": jax.__version__, "jaxlib": jaxlib.__version__, "python": platform.python_version(),
             "host_cpu": _cpu_model(), "xla_flags": os.environ.get("XLA_FLAGS", ""),
-            "compilation_cache_dir": jax.config.jax_compilation_cache_dir}
+            "compilation_cache_dir": jax.config.jax_compilation_cache_dir,
+            "default_matmul_precision": jax.config.jax_default_matmul_precision or "default",
+            "git_commit": git_commit()}
