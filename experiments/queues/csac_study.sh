@@ -20,7 +20,10 @@ OUT=${OUT:-results/sweeps}
 mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 CAC_DATA=${CAC_DATA:-$PWD/runs/cache} JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax-cache
 log="$OUT/log-$stage.txt"
-sweep() { python3 -m experiments.sweep --out runs/sweeps --eval-episodes 100 "$@" 2>&1 | tee -a "$log"; pack; }
+# every sweep resumable: stopped by --time-limit within LIMIT s of the stage's start (exit 75), resumed
+# by calling the same stage again on the same warm machine (experiments/queues/resumable.sh)
+source "$(dirname "$0")/resumable.sh"
+sweep() { resumable_sweep "$@"; pack; }
 pack() { tar czf "$OUT/sweeps-$stage.tgz" -C runs sweeps 2>/dev/null; }
 # the card's recipe (32 Gymnasium streams, seed 0); prints the content hash and checks it against the card
 data() { python3 -m experiments.make_dataset "$1" --streams 32 --seed 0 2>&1 | tail -40 | tee -a "$log"

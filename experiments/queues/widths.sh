@@ -2,6 +2,8 @@
 # The conformal agent's width ablation on a GPU host, in calls of under 10 minutes that resume:
 #   bash experiments/queues/widths.sh ablation-hopper     # 4 sweeps at once, each stopped by --time-limit
 #   bash experiments/queues/widths.sh ablation-hopper     # again on the same warm machine: resumes them
+#   ONE_SET="--set width=behavior --set actor_bc=0.01 --set critic_bc=0.01" \
+#     bash experiments/queues/widths.sh table-walker2d    # a dataset's row of the same-data table
 # Cells (csac-rebrac, hopper-medium, SEEDS seeds x STEPS updates, batch 1024, 100 MJX episodes at
 # STEPS/2 and STEPS, --certify): conformal=false (the ensemble without its term), and the conformal
 # term with width = ensemble / behavior / rnd. The four sweeps run as four processes on the one GPU
@@ -15,30 +17,18 @@ stage=${1:?stage}
 OUT=${OUT:-results/sweeps}
 SEEDS=${SEEDS:-2}
 STEPS=${STEPS:-100000}
-LIMIT=${LIMIT:-420}
+LIMIT=${LIMIT:-470}
 mkdir -p "$OUT" runs/sweeps
 export PYTHONUNBUFFERED=1 CAC_DATA=${CAC_DATA:-$PWD/runs/cache} JAX_COMPILATION_CACHE_DIR=$PWD/runs/jax-cache
 # four processes share the GPU: none may take the default 75% of its memory
 export XLA_PYTHON_CLIENT_PREALLOCATE=false
 log="$OUT/log-$stage.txt"
 start=$(date +%s)
+QUEUE_START=$start
+source "$(dirname "$0")/resumable.sh"
 
 data() {  # the card's recipe, checked against the card's content hash (skipped when already made)
   python3 -m experiments.make_dataset "$1" --streams 32 --seed 0 2>&1 | tail -5 | tee -a "$log"
-}
-
-# one sweep, new or resumed: sweep TAG FLAGS...
-sweep() {
-  local tag=$1; shift
-  local dir=runs/sweeps/$tag resume=""
-  if [ -f "$dir/summary.json" ]; then echo "[$tag] finished earlier" | tee -a "$log"; return 0; fi
-  [ -d "$dir/checkpoints" ] && resume=--resume
-  local left=$(( LIMIT - ($(date +%s) - start) ))
-  python3 -m experiments.sweep --out runs/sweeps --tag "$tag" --eval-episodes 100 --time-limit "$left" \
-    $resume "$@" > "runs/log-$tag.txt" 2>&1
-  local rc=$?
-  echo "[$tag] exit $rc after $(( $(date +%s) - start )) s" | tee -a "$log"
-  grep -v "it/s\]$" "runs/log-$tag.txt" | tail -4 >> "$log"
 }
 
 pack() {  # the sweep directories without checkpoints (too big to carry), and every log
@@ -51,11 +41,29 @@ case $stage in
     common=(--env hopper-medium --algo csac-rebrac --seeds "$SEEDS" --steps "$STEPS" --eval-every $((STEPS / 2))
             --checkpoint-every $((STEPS / 10)) --batch-size 1024 --certify)
     label=$((STEPS / 1000))k
-    sweep "hopper-medium-csac-rebrac-noconf-$label" "${common[@]}" --set conformal=false &
-    sweep "hopper-medium-csac-rebrac-ensemble-$label" "${common[@]}" &
-    sweep "hopper-medium-csac-rebrac-behavior-$label" "${common[@]}" --set width=behavior &
-    sweep "hopper-medium-csac-rebrac-rnd-$label" "${common[@]}" --set width=rnd &
+    resumable_sweep "${common[@]}" --set conformal=false --tag "hopper-medium-csac-rebrac-noconf-$label" &
+    resumable_sweep "${common[@]}" --tag "hopper-medium-csac-rebrac-ensemble-$label" &
+    resumable_sweep "${common[@]}" --set width=behavior --tag "hopper-medium-csac-rebrac-behavior-$label" &
+    resumable_sweep "${common[@]}" --set width=rnd --tag "hopper-medium-csac-rebrac-rnd-$label" &
     wait
+    ;;
+  table-hopper|table-walker2d|table-halfcheetah)
+    # one dataset's row of the same-data table, 4 seeds x TABLE_STEPS: the conformal agent with ONE
+    # configuration for every dataset (ONE_SET: its --set flags, chosen on hopper-medium by the
+    # ablation; the BC weights are part of it, so no per-dataset table applies), then rebrac with
+    # its per-dataset weights, IQL, CQL-tuned, TD3+BC. Several jobs: call it again until it prints done.
+    env=${stage#table-}-medium
+    steps=${TABLE_STEPS:-300000}
+    label=$((steps / 1000))k
+    data "$env"
+    resumable_sweep --env "$env" --algo csac-rebrac --seeds 4 --steps "$steps" --eval-every $((steps / 3)) \
+      --checkpoint-every $((steps / 15)) --batch-size 1024 --certify ${ONE_SET:?set ONE_SET} --tag "$env-csac-rebrac-one-$label" &&
+    resumable_sweep --env "$env" --algo rebrac --seeds 4 --steps "$steps" --eval-every $((steps / 3)) \
+      --checkpoint-every $((steps / 15)) --batch-size 1024 --tag "$env-rebrac-$label" &&
+    for algo in iql cql-tuned td3bc; do
+      resumable_sweep --env "$env" --algo $algo --seeds 4 --steps "$steps" --eval-every $((steps / 3)) \
+        --checkpoint-every $((steps / 15)) --tag "$env-$algo-$label" || break
+    done
     ;;
   *) echo "unknown stage $stage"; exit 2 ;;
 esac
