@@ -356,3 +356,54 @@ def test_a_real_full_disk_refuses_in_one_line_and_prints_nothing_else(tmp_path):
         ckpt.close()
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+# --- 5: one maker per dataset -----------------------------------------------------------------------
+
+RACING_MAKER = textwrap.dedent("""
+    import os, sys, time
+    from pathlib import Path
+    root, me = sys.argv[1], sys.argv[2]
+    os.environ["CAC_DATA"] = os.path.join(root, "cache")
+    from cac_jax.data import identity, load_dataset
+    identity.CARDS_DIR = os.path.join(root, "cards")
+    from cac_jax.generation import cards, make
+    real_make_named, real_write = make.make_named, cards.write_dataset
+
+    def tiny(name, path=None, **kwargs):  # the smallest recipe: 40 transitions, 1 reference episode
+        return real_make_named(name, path, transitions=40, num_streams=2, workers=1, show_progress=False,
+                               reference_episodes=1)
+
+    def slow_write(*args, **kwargs):  # the maker holds the lock for 2 s more: the other one must wait
+        print("writing", flush=True)
+        time.sleep(2.0)
+        return real_write(*args, **kwargs)
+
+    make.make_named, cards.write_dataset = tiny, slow_write
+    Path(root, f"ready-{me}").touch()  # both start together, imports done
+    while len(list(Path(root).glob("ready-*"))) < 2:
+        time.sleep(0.01)
+    data = load_dataset("hopper-random", make_missing=make.make_missing)
+    print("loaded", data.rewards.shape[0], identity.file_content_sha256(make.dataset_path("hopper-random")), flush=True)
+""")
+
+
+def test_two_processes_making_one_dataset_make_it_once(tmp_path):
+    """Two real processes load the same missing dataset at the same moment: one makes it (holding
+    the lock beside the file), the other says it waits, waits, and then loads the file the first made."""
+    procs = [subprocess.Popen([sys.executable, "-c", RACING_MAKER, str(tmp_path), str(i)], cwd=ROOT,
+                              env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for i in range(2)]
+    outs = [p.communicate(timeout=300) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, out + err
+    makers = [i for i, (out, _) in enumerate(outs) if "writing" in out.split()]
+    assert len(makers) == 1, outs  # made once
+    waiter_out, waiter_err = outs[1 - makers[0]]
+    dataset = tmp_path / "cache" / "datasets" / "hopper-random.hdf5"
+    assert f"{dataset}: process {procs[makers[0]].pid} is making this dataset" in waiter_err, outs
+    assert "waiting for it to finish" in waiter_err and "was made by another process meanwhile" in waiter_out
+    loaded = [out.split("loaded ")[1].split() for out, _ in outs]
+    assert loaded[0] == loaded[1] and int(loaded[0][0]) > 0  # the same file, whole, in both
+    names = sorted(os.listdir(dataset.parent))
+    assert not [n for n in names if n.endswith(".tmp")] and "hopper-random.hdf5.lock" in names, names

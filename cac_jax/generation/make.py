@@ -10,22 +10,32 @@ re-running that run and checked against the committed medium policy's hash).
 `make_missing` is what callers hand to `cac_jax.data.load_dataset(name, make_missing=...)` so that
 a missing project dataset is generated on demand.
 
+One maker per dataset file: `make_named` and `make_missing` hold `dataset_lock(path)`, an exclusive
+flock on '<path>.lock' beside the dataset (`cac_jax.training.runlock.FileLock`; the kernel drops it
+when its holder dies, however it dies). A second process making the same dataset (two terminals
+running `make train` on a fresh machine) says that it waits, waits, and `make_missing` then finds
+the file made and uses it; if the first maker failed or was killed, the second makes it. The file
+itself is written under a temporary name and renamed, so it is never seen torn either way.
+
 This module imports JAX only inside functions: rollout worker processes ('spawn') re-import the
 main module (the generator's command line imports this one), and they must start fast and never
 touch an accelerator.
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from cac_jax.data.names import ENV_OF_DATASET, kind_of
 from cac_jax.data.paths import dataset_path
+from cac_jax.training.runlock import FileLock
 
 ROLLOUT_KINDS = ("random", "medium", "expert")
 DEFAULT_STREAMS = {"gym": 32, "mjx": 1000}
@@ -39,6 +49,38 @@ ROLLOUT_METHOD = ("Gymnasium v5 (C MuJoCo); actor in numpy float64 with exact ma
 
 class IdentityMismatch(ValueError):
     """A remade dataset whose content hash is not its committed card's."""
+
+
+_HELD_LOCKS: dict[str, list] = {}  # dataset path -> [FileLock, depth]: reentrant within one process
+
+
+@contextlib.contextmanager
+def dataset_lock(path):
+    """Hold the one-maker lock of the dataset file `path` ('<path>.lock' beside it), waiting (with a
+    line on stderr naming the holder) while another process holds it. Reentrant in a process: a
+    maker that makes its parts (medium-expert) or is called from `make_missing` takes it once."""
+    key = os.path.abspath(os.fspath(path))
+    if key in _HELD_LOCKS:
+        _HELD_LOCKS[key][1] += 1
+        try:
+            yield
+        finally:
+            _HELD_LOCKS[key][1] -= 1
+        return
+    os.makedirs(os.path.dirname(key), exist_ok=True)
+
+    def say_waiting(pid, since):
+        who = f"process {pid}" if pid is not None else "another process"
+        print(f"{key}: {who} is making this dataset{f' (since {since})' if since else ''}; waiting for it "
+              f"to finish", file=sys.stderr, flush=True)
+
+    lock = FileLock(key + ".lock").acquire(on_wait=say_waiting)
+    _HELD_LOCKS[key] = [lock, 1]
+    try:
+        yield
+    finally:
+        del _HELD_LOCKS[key]
+        lock.release()
 
 
 def resolve_backend(backend: str, name: str | None = None) -> str:
@@ -152,11 +194,18 @@ def make_named(name: str, path=None, transitions: int = 1_000_000, num_streams: 
                show_progress: bool = True, reference_episodes: int = REFERENCE_EPISODES) -> dict:
     """Write dataset `name` (e.g. hopper-medium) into the cache and return its card. By default the
     recipe (backend, streams, seed) is the committed card's; a committed content hash must match
-    (else IdentityMismatch) unless update_card, which rewrites the card."""
-    from cac_jax.data import identity
-    from cac_jax.generation import cards
+    (else IdentityMismatch) unless update_card, which rewrites the card. Holds `dataset_lock`."""
     if name not in ENV_OF_DATASET:
         raise ValueError(f"unknown dataset {name!r}; known: {', '.join(ENV_OF_DATASET)}")
+    with dataset_lock(path or dataset_path(name)):  # one maker of this file at a time
+        return _make_named(name, path, transitions, num_streams, seed, backend, workers, update_card,
+                           show_progress, reference_episodes)
+
+
+def _make_named(name, path, transitions, num_streams, seed, backend, workers, update_card, show_progress,
+                reference_episodes) -> dict:
+    from cac_jax.data import identity
+    from cac_jax.generation import cards
     env, kind = ENV_OF_DATASET[name], kind_of(name)
     committed = committed_card(name)
     backend = resolve_backend(backend, name)
@@ -268,8 +317,12 @@ def make_missing(name: str, path) -> None:
     how = ("re-running the behavior run to its medium snapshot (tens of minutes on a CPU)"
            if name.endswith("medium-replay") else
            "from the committed behavior policy (1M transitions; a few minutes on a 2-core CPU)")
-    print(f"{name} is not in the cache: generating {path} {how}", flush=True)
-    make_named(name, path)
+    with dataset_lock(path):
+        if Path(path).is_file():  # another process made it while this one waited for the lock
+            print(f"{name}: {path} was made by another process meanwhile; using it", flush=True)
+            return
+        print(f"{name} is not in the cache: generating {path} {how}", flush=True)
+        make_named(name, path)
 
 
 # --- the same bytes on two machines: short rollouts of every committed policy ------------------

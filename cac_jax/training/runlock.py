@@ -14,6 +14,10 @@ flock locks are per open file description, so a second `RunDirLock` on the same 
 same process is refused too. On network file systems where flock is unsupported, taking the lock
 raises OSError (ENOLCK) with the reason; where it is local to one host (some NFS setups), two
 hosts writing one run directory are not detected.
+
+`FileLock` is the same lock on any file, for writers that should wait rather than be refused: a
+dataset's maker (`cac_jax.generation.make.dataset_lock`) waits for another process making the same
+dataset, then finds it made.
 """
 from __future__ import annotations
 
@@ -44,28 +48,53 @@ def _holder(path: str) -> tuple[int | None, str | None]:
         return None, None
 
 
-class RunDirLock:
-    """Exclusive lock on `run_dir` (which must exist), held from `acquire` to `release`."""
+class FileLock:
+    """Exclusive flock on the file `path` (created if missing, left in place on release), held from
+    `acquire` (or a successful `try_acquire`) to `release`. The holder writes its pid and start time
+    into the file."""
 
-    def __init__(self, run_dir: str):
-        self.run_dir = run_dir
-        self.path = os.path.join(run_dir, LOCK_NAME)
+    def __init__(self, path: str):
+        self.path = path
         self._fd: int | None = None
 
-    def acquire(self) -> "RunDirLock":
+    def try_acquire(self) -> bool:
+        """Take the lock if no other holder has it; False (and nothing held) if one does."""
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise RunDirBusy(self.run_dir, *_holder(self.path)) from None
+            return False
         except BaseException:
             os.close(fd)
             raise
+        self._taken(fd)
+        return True
+
+    def acquire(self, on_wait=None) -> "FileLock":
+        """Take the lock, waiting for the current holder to let go (or die) if there is one; before
+        waiting, `on_wait(pid, since)` is called once with what the holder recorded (None if nothing)."""
+        if self.try_acquire():
+            return self
+        if on_wait is not None:
+            on_wait(*self.holder())
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX)  # interrupted by a signal whose handler raises (Ctrl-C)
+        except BaseException:
+            os.close(fd)
+            raise
+        self._taken(fd)
+        return self
+
+    def _taken(self, fd: int) -> None:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()} {time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode())
         self._fd = fd
-        return self
+
+    def holder(self) -> tuple[int | None, str | None]:
+        """(pid, since) as the holder recorded them; (None, None) if unreadable."""
+        return _holder(self.path)
 
     def release(self) -> None:
         if self._fd is not None:
@@ -80,3 +109,17 @@ class RunDirLock:
 
     def __exit__(self, *exc):
         self.release()
+
+
+class RunDirLock(FileLock):
+    """Exclusive lock on `run_dir` (which must exist), held from `acquire` to `release`; a second
+    writer is refused (RunDirBusy), not kept waiting."""
+
+    def __init__(self, run_dir: str):
+        super().__init__(os.path.join(run_dir, LOCK_NAME))
+        self.run_dir = run_dir
+
+    def acquire(self, on_wait=None) -> "RunDirLock":
+        if not self.try_acquire():
+            raise RunDirBusy(self.run_dir, *self.holder())
+        return self
