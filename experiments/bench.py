@@ -105,6 +105,12 @@ def parse_args(argv=None):
     p.add_argument("--lever-seeds", default=None, help="--matrix: seed counts the levers run at (default --seeds)")
     p.add_argument("--variant", default=None, help="tag every train entry '<algo> [VARIANT]' (e.g. the XLA flags)")
     p.add_argument("--compile-workers", type=int, default=4, help="--matrix: programs compiled at once")
+    p.add_argument("--profile-algos", default="",
+                   help="--matrix: after timing these baselines, trace one more call of the same compiled program "
+                        "with jax.profiler (experiments.profile's summary: kernels, busy vs gap time per update)")
+    p.add_argument("--profile-seeds", type=int, default=4, help="--matrix: the seed count traced")
+    p.add_argument("--profile-out", default=None, help="--matrix: the profiles' JSON ({'profiles': [...]})")
+    p.add_argument("--trace-dir", default="/tmp/cac_bench_trace", help="where the raw traces go")
     p.add_argument("--out", default=None, help="JSON output path (default results/bench.json)")
     p.add_argument("--md", default=None, help="also write the Markdown tables here")
     p.add_argument("--render", default=None, metavar="JSON[,JSON...]",
@@ -246,6 +252,7 @@ class Session:
 
     def __init__(self, args, results, clock):
         self.args, self.results, self.clock = args, results, clock
+        self.profiles = []
 
     def save(self):
         self.results["targets"] = check_targets(self.results)
@@ -346,6 +353,32 @@ def run_matrix(session: Session, names, data):
                 time_one(session, key, runs, p, future, len(wave))
 
 
+def trace_one(args, name: str, p: dict, compiled, untraced_s: float) -> dict:
+    """One more call of a timed program under jax.profiler.trace, summarised per update."""
+    import glob
+
+    from experiments.profile import device_kernels, read_trace, summarize
+
+    trace_dir = os.path.join(args.trace_dir, f"{name}_s{p['num_runs']}_{int(time.time())}")
+    with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+        start = time.perf_counter()
+        jax.block_until_ready(compiled(*p["placed"]))
+        traced_s = time.perf_counter() - start
+    files = glob.glob(os.path.join(trace_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    if not files:
+        raise RuntimeError(f"no perfetto trace was written under {trace_dir}")
+    summary = summarize(device_kernels(read_trace(files[0])), p["steps"], untraced_s)
+    summary.update(algo=name, seeds=p["num_runs"], unroll=p["unroll"], batch_size=p["batch_size"],
+                   precision=p["precision"], untraced_s=untraced_s, traced_s=traced_s,
+                   traced_wall_us_per_update=traced_s * 1e6 / p["steps"], trace=files[0],
+                   trace_bytes=os.path.getsize(files[0]), device=device_info(),
+                   date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"))
+    print(f"[profile] {name} x{p['num_runs']}: {summary['wall_us_per_update']:.1f} us/update wall, "
+          f"{summary['kernels_per_update']:.1f} kernels/update, device busy {summary['busy_us_per_update']:.1f} "
+          f"us/update, gaps {summary['gap_us_per_update']:.1f} us/update", flush=True)
+    return summary
+
+
 def time_one(session: Session, key: str, runs: int, p: dict, future, concurrent_compiles: int):
     args, clock, results = session.args, session.clock, session.results
     try:
@@ -357,6 +390,13 @@ def time_one(session: Session, key: str, runs: int, p: dict, future, concurrent_
         return
     m = session.attempt(f"{key} x{runs}", lambda: time_prepared(p, compiled, args.repeats, args.max_call_s))
     m.update(compile_s=compile_s, compiled_concurrently=concurrent_compiles, xla_flags=os.environ.get("XLA_FLAGS", ""))
+    if key in [n for n in args.profile_algos.split(",") if n] and runs == args.profile_seeds and "median_s" in m:
+        prof = session.attempt(f"{key} x{runs} profile", lambda: trace_one(args, key, p, compiled, m["median_s"]))
+        prof.setdefault("algo", key)
+        prof.setdefault("seeds", runs)
+        session.profiles.append(prof)
+        if args.profile_out:
+            write_text(args.profile_out, json.dumps({"profiles": session.profiles}, indent=1))
     results["train"][key][str(runs)] = m
     if "updates_per_s_total" in m:
         clock.log(f"{key} x{runs}: {m['updates_per_s_total']:,.0f} updates/s total, "

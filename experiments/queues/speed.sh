@@ -6,12 +6,14 @@
 # itself) and each skipped when the stage's budget left is too small:
 #   1 base:   rebrac, csac-rebrac (10 critics) at batch 1024, iql, td3bc at 256; 4 and 16 seeds;
 #             then the MJX eval of 100 episodes x 1000 steps (first call = compile + run, warm median)
-#   2 levers: unroll 10 and 4, matmul precision float32 / tensorfloat32 / bfloat16, rebrac and
-#             csac-rebrac at 4 seeds (entries "rebrac [unroll=10]", ... beside the baseline)
-#   3 profile: a jax.profiler trace of one 1000-update chunk of rebrac and csac-rebrac at 4 seeds:
-#             kernels/update, device busy vs gap time per update, top kernels
-#   4 cmdbuf-while / 5 cmdbuf-off: XLA_FLAGS set before jax starts (separate processes): command
-#             buffers with WHILE,CONDITIONAL added, and command buffers off; rebrac, csac-rebrac x4
+#             and, in the same process, a jax.profiler trace of one more call (one timed chunk) of the
+#             rebrac and csac-rebrac x4 programs: kernels/update, device busy vs gap time, top kernels
+#   2 cmdbuf-while: XLA_FLAGS set before jax starts (a separate process): command buffers with
+#             WHILE,CONDITIONAL added; rebrac, csac-rebrac x4
+#   3 levers: unroll 10 and 4, matmul precision float32 / tensorfloat32 / bfloat16, rebrac and
+#             csac-rebrac at 4 seeds (entries "rebrac [unroll=10]", ... beside the baseline, which
+#             is measured again in this process as "rebrac [baseline, levers process]")
+#   4 cmdbuf-off: command buffers off (--xla_gpu_enable_command_buffer=)
 # After each part the parts are merged into $OUT/bench_gpu.json + .md (so a cut job keeps what it
 # measured); at the end the parts are removed, the smallest trace (< 15 MiB) is kept, and the
 # summary table is printed. $OUT gets: bench_gpu.json, bench_gpu.md, log-speed.txt, trace-*.json.gz
@@ -33,6 +35,7 @@ say() { echo "[speed $((SECONDS - start))s] $*" | tee -a "$log"; }
 # part NAME CAP MIN cmd...: run cmd under timeout min(CAP, budget left - 15 s), skipped below MIN s
 part() {
   local name=$1 cap=$2 min=$3; shift 3
+  cap=$(( cap * ${SPEED_CAP_SCALE:-1} ))   # SPEED_CAP_SCALE: slower machines (the CPU test)
   local t=$(( $(left) - 15 )); (( t > cap )) && t=$cap
   if (( t < min )); then say "$name: skipped ($(left) s of the budget left)"; return; fi
   say "$name: start (timeout ${t}s)"
@@ -53,16 +56,16 @@ merge() {
 }
 
 if [[ -n ${SPEED_QUICK:-} ]]; then   # CPU smoke sizes: every path, seconds per call
-  ROWS=5000; SEEDS=1,2; LSEEDS=1; STEPS="rebrac=50,csac-rebrac=50,iql=50,td3bc=50"; REP=2; PSTEPS=50
+  ROWS=5000; SEEDS=1,2; LSEEDS=1; STEPS="rebrac=50,csac-rebrac=50,iql=50,td3bc=50"; REP=2
   EVAL="--eval-episodes 2 --eval-max-steps 20 --eval-repeats 1"; LEVERS=unroll=2,precision=bfloat16
-  WORKERS=2; PARGS="--rows 5000"
+  WORKERS=2; LWORKERS=2
 else
   # Sized from the H200 rates of 2026-12-21 (4 seeds, per seed: rebrac 1,104/s, csac-rebrac ~540,
   # iql 2,209, td3bc 2,809): about 1 s per timed call at 4 seeds, at most ~4 s at 16 seeds.
-  ROWS=1000000; SEEDS=4,16; LSEEDS=4; STEPS="rebrac=1000,csac-rebrac=500,iql=2000,td3bc=2000"; REP=3; PSTEPS=1000
+  ROWS=1000000; SEEDS=4,16; LSEEDS=4; STEPS="rebrac=1000,csac-rebrac=500,iql=2000,td3bc=2000"; REP=3
   EVAL="--eval-episodes 100 --eval-max-steps 1000 --eval-repeats 2"
   LEVERS=unroll=10,unroll=4,precision=float32,precision=tensorfloat32,precision=bfloat16
-  WORKERS=8; PARGS=""
+  WORKERS=8; LWORKERS=12
 fi
 common=(--matrix --batch recommended --algo-steps "$STEPS" --steps 1000 --repeats "$REP" --rows "$ROWS"
         --max-call-s 10 --compile-workers "$WORKERS" --skip compile,loop,envs)
@@ -72,11 +75,18 @@ case $stage in
     say "commit $commit; budget ${BUDGET}s; XLA_FLAGS='${XLA_FLAGS:-}'; $(date -u +%FT%TZ)"
     command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,driver_version,clocks.sm,power.limit \
       --format=csv 2>&1 | tee -a "$log"
-    part base 200 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac,iql,td3bc \
-      --seeds "$SEEDS" $EVAL --budget-s 170 --out "$OUT/parts/base.json"
-    part levers 170 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" \
+    # the profile traces one more call of base's own compiled rebrac / csac-rebrac x4 programs
+    part base 230 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac,iql,td3bc \
+      --seeds "$SEEDS" $EVAL --budget-s 200 --out "$OUT/parts/base.json" \
+      --profile-algos rebrac,csac-rebrac --profile-seeds "$LSEEDS" --profile-out "$OUT/parts/profile.json" \
+      --trace-dir /tmp/cac_speed_trace
+    cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+    XLA_FLAGS="${XLA_FLAGS:-} $cb" part cmdbuf-while 80 40 "$PY" -m experiments.bench "${common[@]}" \
+      --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-while \
+      --budget-s 65 --out "$OUT/parts/cmdbuf-while.json"
+    part levers 150 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" \
       --levers "$LEVERS" --lever-algos rebrac,csac-rebrac --lever-seeds "$LSEEDS" --skip compile,loop,envs,eval \
-      --budget-s 150 --out "$OUT/parts/levers.json"
+      --compile-workers "$LWORKERS" --budget-s 130 --out "$OUT/parts/levers.json"
     # the baseline rows are in base.json: levers.json's own baseline "rebrac"/"csac-rebrac" entries
     # (same job, measured again beside the levers) are renamed so that merging keeps both
     [[ -s $OUT/parts/levers.json ]] && "$PY" - "$OUT/parts/levers.json" <<'EOF'
@@ -86,15 +96,10 @@ r = json.load(open(path))
 r["train"] = {(k if " [" in k else f"{k} [baseline, levers process]"): v for k, v in r["train"].items()}
 json.dump(r, open(path, "w"), indent=1)
 EOF
-    part profile 110 45 "$PY" -m experiments.profile --algo rebrac,csac-rebrac --seeds "${LSEEDS}" --steps "$PSTEPS" \
-      --batch recommended $PARGS --trace-dir /tmp/cac_speed_trace --out "$OUT/parts/profile.json"
-    cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-    XLA_FLAGS="${XLA_FLAGS:-} $cb" part cmdbuf-while 90 40 "$PY" -m experiments.bench "${common[@]}" \
-      --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-while \
-      --budget-s 75 --out "$OUT/parts/cmdbuf-while.json"
-    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" part cmdbuf-off 90 40 "$PY" -m experiments.bench \
+    merge
+    XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" part cmdbuf-off 80 40 "$PY" -m experiments.bench \
       "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-off \
-      --budget-s 75 --out "$OUT/parts/cmdbuf-off.json"
+      --budget-s 65 --out "$OUT/parts/cmdbuf-off.json"
     if merge; then
       # keep one trace under 15 MiB (the smallest), then drop the parts: $OUT stays at <= 4 files
       "$PY" - "$OUT/parts/profile.json" "$OUT" <<'EOF' 2>&1 | tee -a "$log"
