@@ -101,6 +101,8 @@ def parse_args(argv=None):
                    help="jax.default_matmul_precision for every measurement (default: JAX's default)")
     p.add_argument("--levers", default="",
                    help="--matrix: comma-separated unroll=N / precision=P, each measured beside the baseline")
+    p.add_argument("--levers-only", action="store_true",
+                   help="--matrix: measure only the levers (the baselines come from another process of the job)")
     p.add_argument("--lever-algos", default=None, help="--matrix: algorithms the levers run on (default all)")
     p.add_argument("--lever-seeds", default=None, help="--matrix: seed counts the levers run at (default --seeds)")
     p.add_argument("--variant", default=None, help="tag every train entry '<algo> [VARIANT]' (e.g. the XLA flags)")
@@ -302,7 +304,7 @@ def run_matrix(session: Session, names, data):
     """--matrix: lower every training measurement, compile them all in a thread pool, then time
     each one alone (warm-up excluded, median of --repeats), saving after each."""
     args, clock, results = session.args, session.clock, session.results
-    specs = [(name, runs, {}) for name in names for runs in args.seeds]
+    specs = [] if args.levers_only else [(name, runs, {}) for name in names for runs in args.seeds]
     lever_algos = names if args.lever_algos is None else [n for n in args.lever_algos.split(",") if n]
     specs += [(name, runs, lever) for lever in args.levers for name in lever_algos for runs in args.lever_seeds]
     agents, prepared = {}, []

@@ -10,9 +10,9 @@
 #             rebrac and csac-rebrac x4 programs: kernels/update, device busy vs gap time, top kernels
 #   2 cmdbuf-while: XLA_FLAGS set before jax starts (a separate process): command buffers with
 #             WHILE,CONDITIONAL added; rebrac, csac-rebrac x4
-#   3 levers: unroll 10 and 4, matmul precision float32 / tensorfloat32 / bfloat16, rebrac and
-#             csac-rebrac at 4 seeds (entries "rebrac [unroll=10]", ... beside the baseline, which
-#             is measured again in this process as "rebrac [baseline, levers process]")
+#   3 levers: unroll 10, bf16, unroll 4, tf32, float32 (compiled 4 programs at a time, in that order:
+#             a wave past the budget is recorded as skipped), rebrac and csac-rebrac at 4 seeds,
+#             entries "rebrac [unroll=10]", ... beside base's baseline "rebrac"
 #   4 cmdbuf-off: command buffers off (--xla_gpu_enable_command_buffer=)
 # After each part the parts are merged into $OUT/bench_gpu.json + .md (so a cut job keeps what it
 # measured); at the end the parts are removed, the smallest trace (< 15 MiB) is kept, and the
@@ -64,8 +64,8 @@ else
   # iql 2,209, td3bc 2,809): about 1 s per timed call at 4 seeds, at most ~4 s at 16 seeds.
   ROWS=1000000; SEEDS=4,16; LSEEDS=4; STEPS="rebrac=1000,csac-rebrac=500,iql=2000,td3bc=2000"; REP=3
   EVAL="--eval-episodes 100 --eval-max-steps 1000 --eval-repeats 2"
-  LEVERS=unroll=10,unroll=4,precision=float32,precision=tensorfloat32,precision=bfloat16
-  WORKERS=8; LWORKERS=12
+  LEVERS=unroll=10,precision=bfloat16,unroll=4,precision=tensorfloat32,precision=float32
+  WORKERS=8; LWORKERS=4
 fi
 common=(--matrix --batch recommended --algo-steps "$STEPS" --steps 1000 --repeats "$REP" --rows "$ROWS"
         --max-call-s 10 --compile-workers "$WORKERS" --skip compile,loop,envs)
@@ -76,26 +76,19 @@ case $stage in
     command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,driver_version,clocks.sm,power.limit \
       --format=csv 2>&1 | tee -a "$log"
     # the profile traces one more call of base's own compiled rebrac / csac-rebrac x4 programs
-    part base 230 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac,iql,td3bc \
-      --seeds "$SEEDS" $EVAL --budget-s 200 --out "$OUT/parts/base.json" \
+    part base 220 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac,iql,td3bc \
+      --seeds "$SEEDS" $EVAL --budget-s 160 --out "$OUT/parts/base.json" \
       --profile-algos rebrac,csac-rebrac --profile-seeds "$LSEEDS" --profile-out "$OUT/parts/profile.json" \
       --trace-dir /tmp/cac_speed_trace
     cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-    XLA_FLAGS="${XLA_FLAGS:-} $cb" part cmdbuf-while 80 40 "$PY" -m experiments.bench "${common[@]}" \
+    XLA_FLAGS="${XLA_FLAGS:-} $cb" part cmdbuf-while 75 40 "$PY" -m experiments.bench "${common[@]}" \
       --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-while \
-      --budget-s 65 --out "$OUT/parts/cmdbuf-while.json"
+      --budget-s 60 --out "$OUT/parts/cmdbuf-while.json"
+    # levers in waves of LWORKERS programs (2 levers x 2 algorithms), the likeliest gains first; each
+    # wave is saved once timed, and a wave past --budget-s is recorded as skipped
     part levers 150 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" \
-      --levers "$LEVERS" --lever-algos rebrac,csac-rebrac --lever-seeds "$LSEEDS" --skip compile,loop,envs,eval \
-      --compile-workers "$LWORKERS" --budget-s 130 --out "$OUT/parts/levers.json"
-    # the baseline rows are in base.json: levers.json's own baseline "rebrac"/"csac-rebrac" entries
-    # (same job, measured again beside the levers) are renamed so that merging keeps both
-    [[ -s $OUT/parts/levers.json ]] && "$PY" - "$OUT/parts/levers.json" <<'EOF'
-import json, sys
-path = sys.argv[1]
-r = json.load(open(path))
-r["train"] = {(k if " [" in k else f"{k} [baseline, levers process]"): v for k, v in r["train"].items()}
-json.dump(r, open(path, "w"), indent=1)
-EOF
+      --levers "$LEVERS" --levers-only --lever-algos rebrac,csac-rebrac --lever-seeds "$LSEEDS" \
+      --skip compile,loop,envs,eval --compile-workers "$LWORKERS" --budget-s 120 --out "$OUT/parts/levers.json"
     merge
     XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" part cmdbuf-off 80 40 "$PY" -m experiments.bench \
       "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-off \
