@@ -262,9 +262,9 @@ class Session:
         if self.args.md:
             write_text(self.args.md, tables(self.results))
 
-    def attempt(self, label, fn):
+    def attempt(self, label, fn, check_budget=True):
         """Run one measurement; errors and the time budget turn into a recorded reason."""
-        if self.clock.over_budget():
+        if check_budget and self.clock.over_budget():
             self.clock.log(f"{label}: skipped (time budget)")
             return {"skipped": "time budget"}
         try:
@@ -390,10 +390,13 @@ def time_one(session: Session, key: str, runs: int, p: dict, future, concurrent_
         results["train"][key][str(runs)] = {"error": f"compile: {type(error).__name__}: {error}"}
         session.save()
         return
-    m = session.attempt(f"{key} x{runs}", lambda: time_prepared(p, compiled, args.repeats, args.max_call_s))
+    # a compiled program is always timed (seconds): --budget-s gates the next wave's compile only
+    m = session.attempt(f"{key} x{runs}", lambda: time_prepared(p, compiled, args.repeats, args.max_call_s),
+                        check_budget=False)
     m.update(compile_s=compile_s, compiled_concurrently=concurrent_compiles, xla_flags=os.environ.get("XLA_FLAGS", ""))
     if key in [n for n in args.profile_algos.split(",") if n] and runs == args.profile_seeds and "median_s" in m:
-        prof = session.attempt(f"{key} x{runs} profile", lambda: trace_one(args, key, p, compiled, m["median_s"]))
+        prof = session.attempt(f"{key} x{runs} profile", lambda: trace_one(args, key, p, compiled, m["median_s"]),
+                               check_budget=False)
         prof.setdefault("algo", key)
         prof.setdefault("seeds", runs)
         session.profiles.append(prof)

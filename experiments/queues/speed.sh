@@ -30,12 +30,13 @@ log="$OUT/log-speed.txt"
 commit=$(git rev-parse HEAD 2>/dev/null || echo "${CAC_GIT_COMMIT:-unknown}")
 export CAC_GIT_COMMIT=$commit
 start=$SECONDS
+scaled() { echo $(( $1 * ${SPEED_CAP_SCALE:-1} )); }   # SPEED_CAP_SCALE: slower machines (the CPU test)
 left() { echo $((BUDGET - (SECONDS - start))); }
 say() { echo "[speed $((SECONDS - start))s] $*" | tee -a "$log"; }
 # part NAME CAP MIN cmd...: run cmd under timeout min(CAP, budget left - 15 s), skipped below MIN s
 part() {
   local name=$1 cap=$2 min=$3; shift 3
-  cap=$(( cap * ${SPEED_CAP_SCALE:-1} ))   # SPEED_CAP_SCALE: slower machines (the CPU test)
+  cap=$(scaled "$cap")
   local t=$(( $(left) - 15 )); (( t > cap )) && t=$cap
   if (( t < min )); then say "$name: skipped ($(left) s of the budget left)"; return; fi
   say "$name: start (timeout ${t}s)"
@@ -58,16 +59,16 @@ merge() {
 if [[ -n ${SPEED_QUICK:-} ]]; then   # CPU smoke sizes: every path, seconds per call
   ROWS=5000; SEEDS=1,2; LSEEDS=1; STEPS="rebrac=50,csac-rebrac=50,iql=50,td3bc=50"; REP=2
   EVAL="--eval-episodes 2 --eval-max-steps 20 --eval-repeats 1"; LEVERS=unroll=2,precision=bfloat16
-  WORKERS=2; LWORKERS=2
+  WORKERS=2; LWORKERS=2; BATCH=rebrac=64,csac-rebrac=64,iql=64,td3bc=64  # the CPU cannot do 1024
 else
   # Sized from the H200 rates of 2026-12-21 (4 seeds, per seed: rebrac 1,104/s, csac-rebrac ~540,
   # iql 2,209, td3bc 2,809): about 1 s per timed call at 4 seeds, at most ~4 s at 16 seeds.
   ROWS=1000000; SEEDS=4,16; LSEEDS=4; STEPS="rebrac=1000,csac-rebrac=500,iql=2000,td3bc=2000"; REP=3
   EVAL="--eval-episodes 100 --eval-max-steps 1000 --eval-repeats 2"
   LEVERS=unroll=10,precision=bfloat16,unroll=4,precision=tensorfloat32,precision=float32
-  WORKERS=8; LWORKERS=4
+  WORKERS=8; LWORKERS=4; BATCH=recommended
 fi
-common=(--matrix --batch recommended --algo-steps "$STEPS" --steps 1000 --repeats "$REP" --rows "$ROWS"
+common=(--matrix --batch "$BATCH" --algo-steps "$STEPS" --steps 1000 --repeats "$REP" --rows "$ROWS"
         --max-call-s 10 --compile-workers "$WORKERS" --skip compile,loop,envs)
 
 case $stage in
@@ -76,23 +77,23 @@ case $stage in
     command -v nvidia-smi > /dev/null && nvidia-smi --query-gpu=name,driver_version,clocks.sm,power.limit \
       --format=csv 2>&1 | tee -a "$log"
     # the profile traces one more call of base's own compiled rebrac / csac-rebrac x4 programs
-    part base 220 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac,iql,td3bc \
-      --seeds "$SEEDS" $EVAL --budget-s 160 --out "$OUT/parts/base.json" \
+    part base 240 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac,iql,td3bc \
+      --seeds "$SEEDS" $EVAL --budget-s $(scaled 180) --out "$OUT/parts/base.json" \
       --profile-algos rebrac,csac-rebrac --profile-seeds "$LSEEDS" --profile-out "$OUT/parts/profile.json" \
       --trace-dir /tmp/cac_speed_trace
     cb="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
     XLA_FLAGS="${XLA_FLAGS:-} $cb" part cmdbuf-while 75 40 "$PY" -m experiments.bench "${common[@]}" \
       --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-while \
-      --budget-s 60 --out "$OUT/parts/cmdbuf-while.json"
+      --budget-s $(scaled 60) --out "$OUT/parts/cmdbuf-while.json"
     # levers in waves of LWORKERS programs (2 levers x 2 algorithms), the likeliest gains first; each
     # wave is saved once timed, and a wave past --budget-s is recorded as skipped
     part levers 150 60 "$PY" -m experiments.bench "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" \
       --levers "$LEVERS" --levers-only --lever-algos rebrac,csac-rebrac --lever-seeds "$LSEEDS" \
-      --skip compile,loop,envs,eval --compile-workers "$LWORKERS" --budget-s 120 --out "$OUT/parts/levers.json"
+      --skip compile,loop,envs,eval --compile-workers "$LWORKERS" --budget-s $(scaled 120) --out "$OUT/parts/levers.json"
     merge
     XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" part cmdbuf-off 80 40 "$PY" -m experiments.bench \
       "${common[@]}" --algos rebrac,csac-rebrac --seeds "$LSEEDS" --skip compile,loop,envs,eval --variant cmdbuf-off \
-      --budget-s 65 --out "$OUT/parts/cmdbuf-off.json"
+      --budget-s $(scaled 65) --out "$OUT/parts/cmdbuf-off.json"
     if merge; then
       # keep one trace under 15 MiB (the smallest), then drop the parts: $OUT stays at <= 4 files
       "$PY" - "$OUT/parts/profile.json" "$OUT" <<'EOF' 2>&1 | tee -a "$log"
