@@ -73,10 +73,49 @@ def test_resume_refuses_another_recipe_and_a_missing_checkpoint(tmp_path):
         behavior.train_behavior_gym(short, out_dir=str(tmp_path / "none"), progress=False, resume=True)
 
 
-@pytest.mark.skipif(jax.default_backend() != "gpu",
-                    reason="MJX behavior runs compile for ~40 min on the 2-core CPU (checked there by hand, "
-                           "2026-12-18); a GPU does it in a few minutes")
+MJX_TEST = "test_resumed_mjx_run_equals_the_uninterrupted_one"
+IN_GPU_CHILD = "CAC_TEST_MJX_GPU_CHILD"  # set in the child process that runs the MJX test on the GPU
+
+
+def gpu_unavailable() -> str | None:
+    """Why JAX would not find a GPU on this host (None if it does). The suite pins this process to
+    the CPU (conftest.py sets JAX_PLATFORMS=cpu), so the GPU is looked for the way a child process
+    would see it: an NVIDIA device node first (no child on a machine without one), then a JAX probe
+    with JAX_PLATFORMS left to JAX's own choice."""
+    import glob
+    import subprocess
+    import sys
+    import shutil
+    if not (glob.glob("/dev/nvidia[0-9]*") or glob.glob("/proc/driver/nvidia/gpus/*") or shutil.which("nvidia-smi")):
+        return "no NVIDIA GPU on this host (no /dev/nvidia<N>, /proc/driver/nvidia/gpus or nvidia-smi)"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
+    probe = subprocess.run([sys.executable, "-c", "import jax; print(jax.default_backend())"], env=env,
+                           capture_output=True, text=True, timeout=300)
+    backend = probe.stdout.strip().splitlines()[-1] if probe.stdout.strip() else f"nothing ({probe.stderr[-200:]})"
+    return None if backend == "gpu" else f"an NVIDIA device is there but JAX's default backend is {backend} (jax[cuda] missing?)"
+
+
 def test_resumed_mjx_run_equals_the_uninterrupted_one(tmp_path, monkeypatch):
+    """MJX behavior runs compile for ~40 min on the 2-core CPU (checked there by hand, 2026-12-18); a
+    GPU does it in a few minutes. Under the suite this process runs on the CPU even on a GPU host, so
+    where a GPU exists the test runs itself again in a child process that JAX puts on the GPU, and the
+    skip says which of the two is missing otherwise."""
+    if jax.default_backend() != "gpu":
+        if os.environ.get(IN_GPU_CHILD):
+            pytest.fail(f"the child process meant to run on the GPU got JAX backend {jax.default_backend()}")
+        why = gpu_unavailable()
+        if why is not None:
+            pytest.skip(f"needs a GPU (an MJX behavior run compiles for ~40 min on a CPU): {why}")
+        import subprocess
+        import sys
+        env = {**{k: v for k, v in os.environ.items() if k not in ("JAX_PLATFORMS", "XLA_FLAGS")},
+               "JAX_PLATFORMS": "cuda", IN_GPU_CHILD: "1"}  # the child's conftest.py sets its XLA_FLAGS
+        child = subprocess.run([sys.executable, "-m", "pytest", f"{__file__}::{MJX_TEST}", "-n", "0", "-q",
+                                "-p", "no:cacheprovider", "--basetemp", str(tmp_path / "child")],
+                               cwd=os.path.dirname(os.path.dirname(__file__)), env=env, capture_output=True,
+                               text=True, timeout=3600)
+        assert child.returncode == 0 and " passed" in child.stdout, child.stdout[-4000:] + child.stderr[-2000:]
+        return
     cfg = behavior.BehaviorConfig(env="hopper", num_envs=2, env_steps=80, start_steps=20, updates_per_step=1,
                                   batch_size=8, snapshot_every=20, eval_episodes=1, hidden=(8, 8))
     full = behavior.train_behavior(cfg, out_dir=str(tmp_path / "full"), progress=False)

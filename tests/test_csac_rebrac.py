@@ -103,8 +103,12 @@ def test_q_hat_zero_ablation_is_the_ensemble_mean_rebrac_actor():
     # and the ablation's calibration leaves q_hat at 0 while reporting the quantile it would use
     cfg = csac_rebrac.CSACReBRACConfig(**TINY, conformal=False)
     nets, state = tiny_state(cfg)
-    new, m = csac_rebrac.calibration_step(cfg, nets, state, calib_split(), jax.random.PRNGKey(0))
-    assert float(new.q_hat) == 0.0 and float(m["q_hat"]) == 0.0 and float(m["calib_q_hat"]) > 0.0
+    calib, key = calib_split(), jax.random.PRNGKey(0)
+    new, m = csac_rebrac.calibration_step(cfg, nets, state, calib, key)
+    scores = np.sort(np.asarray(csac_rebrac.calibration_scores(cfg, nets, state, calib, key)[0], np.float64))
+    k = math.ceil((scores.size + 1) * (1 - Fraction(str(cfg.miscoverage))))  # the exact conformal rank
+    assert float(new.q_hat) == 0.0 and float(m["q_hat"]) == 0.0
+    assert float(m["calib_q_hat"]) == pytest.approx(scores[k - 1], rel=1e-6) and scores[k - 2] < scores[k - 1]
 
 
 def test_calibration_is_the_exact_quantile_of_numpy_scores():
@@ -182,8 +186,16 @@ def test_short_run_through_the_trainer_and_grid_fields():
     state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0), data)
     for name in ("critic_loss", "actor_loss", "q_hat", "sigma_policy", "sigma_data", "calib_width"):
         assert np.all(np.isfinite(np.asarray(metrics[name]))), name
+    # the last calibration (after the run's last update, with the trainer's key for it) is the exact
+    # conformal quantile of the held-out scores of the final state (q_hat never enters the scores)
+    last_key = jax.random.split(jax.random.split(jax.random.fold_in(jax.random.split(jax.random.PRNGKey(0))[1], 1),
+                                                 2)[-1], 51)[-1]
+    nets = csac_rebrac.make_networks(agent.config, 11, 3)
+    scores = csac_rebrac.calibration_scores(agent.config, nets, state.agent, data.calib, last_key)[0]
+    scores = np.sort(np.asarray(scores, np.float64))
+    k = math.ceil((scores.size + 1) * (1 - Fraction(str(agent.config.miscoverage))))
     q_hat = np.asarray(metrics["q_hat"])
-    assert np.all(q_hat != 1.0) and np.all(q_hat > 0)  # calibrated, away from init_q_hat
+    assert q_hat[-1] == float(state.agent.q_hat) == pytest.approx(scores[k - 1], rel=1e-5)
     cfg = agents.get_config("csac-rebrac", dataset="hopper-medium")
     assert (cfg.actor_bc, cfg.critic_bc, cfg.num_critics, cfg.shared_targets) == (0.01, 0.001, 10, False)
     sharding.check_grid("csac-rebrac", None, sharding.grid(actor_bc=[0.003, 0.01, 0.03], prior_scale=[0.0, 3.0]), 1000)

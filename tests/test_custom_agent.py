@@ -8,10 +8,12 @@ y = r + gamma (1 - d) Q(s', 0) (no gradient through y), scores |Q - y| on held-o
 split-conformal threshold q_hat at `miscoverage`; its policy always plays 0."""
 import csv
 import dataclasses
+import math
 import json
 import os
 import sys
 import types
+from fractions import Fraction
 from typing import ClassVar, NamedTuple
 
 import jax
@@ -139,6 +141,18 @@ def test_it_trains_through_the_cli_and_its_loss_is_checked(registered, dataset_f
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 2 * 2 and all(np.isfinite(float(r["critic_loss"])) for r in rows)
+    # each seed's q_hat logged at update 40 is the exact conformal quantile of its final critic's
+    # held-out scores, by hand in float64: |w . [s, a] + b - (r + gamma (1 - d) (w . [s', 0] + b))|
+    reloaded = run_lib.reload_run(str(run_dir))
+    calib = reloaded.run.data.calib
+    x = np.concatenate([calib.observations, calib.actions], -1).astype(np.float64)
+    x_next = np.concatenate([calib.next_observations, np.zeros_like(calib.actions)], -1).astype(np.float64)
+    k = math.ceil((calib.size + 1) * (1 - Fraction("0.2")))
+    for seed in (0, 1):
+        w, b = (np.asarray(reloaded.state.agent.critic.params[n][seed], np.float64) for n in ("w", "b"))
+        scores = np.sort(np.abs(x @ w + b - (calib.rewards + 0.9 * (1.0 - calib.terminals) * (x_next @ w + b))))
+        logged = [float(r["q_hat"]) for r in rows if int(r["seed"]) == seed and int(r["step"]) == 40]
+        assert logged == [pytest.approx(scores[k - 1], rel=1e-5)], (seed, logged, scores[k - 1])
     # the divergence check reads the contract's loss names: a non-finite critic_loss stops the run
     with pytest.raises(train.RunDiverged, match="critic_loss"):
         train.check_finite({"critic_loss": np.array([[1.0, np.nan]]), "q_hat": np.zeros((1, 2))}, 40)
@@ -155,9 +169,19 @@ def test_a_sweep_traces_its_miscoverage_and_checks_its_coverage(registered, data
     cov = summary["coverage"]
     # each run's band is [1 - miscoverage, 1 - miscoverage + 1/(n+1)] at its own miscoverage
     assert [round(b[0], 6) for b in cov["band_per_run"]] == [0.8, 0.6]
-    # half of the held-out rows calibrate, the other half test: coverage near each run's 1 - alpha
-    for c, level in zip(cov["mean_coverage_per_run"], (0.8, 0.6)):
-        assert abs(c - level) < 0.1
+    # half of the held-out rows calibrate (n), the other half test (m), over S random halvings. For
+    # distinct scores a random halving puts the test rows' ranks among the calibration rows uniformly,
+    # so the number of test rows at or below the k-th smallest calibration score (k = ceil((n+1)(1-alpha)))
+    # is negative hypergeometric: mean m k / (n+1), variance m (n+m+1) k (n+1-k) / ((n+1)^2 (n+2)). A
+    # split's coverage X lies in [0, 1]; the mean of S independent splits is within t of k / (n+1) but
+    # with probability at most 2 exp(-S t^2 / (2 Var X + 2t/3)) (Bernstein): t is solved for 1e-6
+    n, m, splits = cov["n_calibration"], cov["n_test"], cov["splits"]
+    for c, alpha in zip(cov["mean_coverage_per_run"], ("0.2", "0.4")):
+        k = math.ceil((n + 1) * (1 - Fraction(alpha)))
+        var = (n + m + 1) * k * (n + 1 - k) / ((n + 1) ** 2 * (n + 2) * m)
+        log_term = math.log(2 / 1e-6)
+        t = (2 * log_term / 3 + math.sqrt((2 * log_term / 3) ** 2 + 8 * splits * log_term * var)) / (2 * splits)
+        assert abs(c - k / (n + 1)) <= t, (c, k / (n + 1), t)
     with open(tmp_path / "t" / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     assert sorted({float(r["miscoverage"]) for r in rows}) == pytest.approx([0.2, 0.4])

@@ -102,12 +102,30 @@ def test_backends_agree_on_constant_actions(action, mjx_seeds):
         assert ref_length < MAX_STEPS
 
 
-def test_lengths_bounded_and_returns_finite():
-    """Gym backend with reset noise and a random linear policy: 1 <= length <= max_steps."""
-    result = ev.evaluate(linear_policy, random_linear(0, scale=0.5), ENV, 5, jax.random.PRNGKey(1),
-                         backend="gym", max_steps=40)
-    assert np.all(result.lengths >= 1) and np.all(result.lengths <= 40)
-    assert np.all(np.isfinite(result.returns))
+def test_gym_returns_and_lengths_are_gymnasiums_own_episodes():
+    """Gym backend with reset noise and a random linear policy: each episode's return and length are
+    those of a plain Gymnasium loop here, from the start seeds the key draws (`_gym_rollout`: the first
+    half of split(key), randint in [0, 2^31 - 1)) and the policy in numpy float32."""
+    import gymnasium
+    params = random_linear(0, scale=0.5)
+    result = ev.evaluate(linear_policy, params, ENV, 5, jax.random.PRNGKey(1), backend="gym", max_steps=40)
+    w, b = np.asarray(params["w"], np.float32), np.asarray(params["b"], np.float32)
+    seeds = np.asarray(jax.random.randint(jax.random.split(jax.random.PRNGKey(1))[0], (5,), 0, 2**31 - 1))
+    want_returns, want_lengths = [], []
+    for seed in seeds:
+        env = gymnasium.make("Hopper-v5", max_episode_steps=40)
+        obs, _ = env.reset(seed=int(seed))
+        total, length, done = 0.0, 0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(np.tanh(obs.astype(np.float32) @ w + b))
+            total, length, done = total + reward, length + 1, terminated or truncated
+        env.close()
+        want_returns.append(total)
+        want_lengths.append(length)
+    np.testing.assert_array_equal(result.lengths, want_lengths)
+    np.testing.assert_allclose(result.returns, want_returns, rtol=1e-4)
+    assert len(set(want_lengths)) > 1  # some episodes terminate early: the length is the episode's own
+    assert result.normalized_std == pytest.approx(np.std(normalized_score(ENV, np.asarray(want_returns))), rel=1e-4)
     assert result.normalized_std == pytest.approx(
         np.std(normalized_score(ENV, result.returns)), rel=1e-9)
 

@@ -376,15 +376,21 @@ def test_the_readme_policy_example_plays_an_episode(tmp_path, monkeypatch):
 
 
 def test_the_render_command_writes_a_video_of_the_requested_size(tmp_path):
+    """Skipped only where no OpenGL backend can make a bare MuJoCo context (render.find_gl's probe, in a
+    child process, none of this project's code: the system lacks the libraries). Where one can, the
+    command must write the video: a failure at its first frame is a rendering bug, not a missing OSMesa."""
     import imageio.v2 as imageio
+    from experiments import render
+    backend, failed = render.find_gl()
+    if backend is None:
+        pytest.skip(render.no_gl_reason(failed))
     path, *_ = tiny_policy_file(tmp_path / "p.msgpack")
     out = str(tmp_path / "hopper.mp4")
     cmd = [sys.executable, "-m", "experiments.render", "--policy", path, "--episodes", "2", "--max-steps", "3",
            "--width", "96", "--height", "64", "--out", out]
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env={**os.environ, "JAX_PLATFORMS": "cpu"})
-    if done.returncode == 3:
-        pytest.skip(f"MuJoCo cannot render on this machine: {done.stderr.strip().splitlines()[-1]}")
-    assert done.returncode == 0, done.stderr
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", "MUJOCO_GL": backend})
+    assert done.returncode == 0, f"MUJOCO_GL={backend} makes a context here, yet: {done.stderr}"
     assert "Traceback" not in done.stderr and "2 episode(s)" in done.stdout
     reader = imageio.get_reader(out)
     frames = [frame for frame in reader]

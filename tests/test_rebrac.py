@@ -185,9 +185,22 @@ def test_short_run_through_the_trainer():
     agent = agents.make_agent("rebrac", 11, 3, hidden=(16, 16), critic_hidden=(16, 16))
     trainer = make_trainer(agent, TrainConfig(steps=200, batch_size=64, calib_every=50, log_every=100))
     state, metrics = jax.jit(trainer.train)(jax.random.PRNGKey(0), data)
-    for name in ("critic_loss", "actor_loss", "bc_mse", "target_mean"):
-        assert np.all(np.isfinite(np.asarray(metrics[name]))), name
+    # the first logged block replayed by hand: agent.update on the trainer's keys and batches, one
+    # update at a time; each logged metric is the mean over the block's 100 updates
+    _, run_key = jax.random.split(jax.random.PRNGKey(0))
+    replay = agent.init(jax.random.split(jax.random.PRNGKey(0))[0])
+    update = jax.jit(agent.update)
+    per_update = []
+    for period_key in jax.random.split(jax.random.fold_in(run_key, 0), 2):  # 2 calibration periods
+        for update_key in jax.random.split(period_key, 51)[:-1]:  # 50 updates, then calibration's key
+            batch_key, step_key = jax.random.split(update_key)
+            replay, m = update(replay, common.sample_batch(data.train, batch_key, 64), step_key)
+            per_update.append(m)
+    for name in ("critic_loss", "actor_loss", "bc_mse", "target_mean", "actor_updated"):
+        np.testing.assert_allclose(float(np.asarray(metrics[name])[0]),
+                                   np.mean([float(m[name]) for m in per_update]), rtol=1e-5, err_msg=name)
     np.testing.assert_allclose(np.asarray(metrics["actor_updated"]), 0.5)  # every second update
     assert int(state.agent.step) == 200
-    action = agent.policy(agent.policy_params(state.agent), jnp.asarray(data.calib.observations[:5]))
-    assert action.shape == (5, 3) and np.all(np.abs(np.asarray(action)) <= 1.0)
+    obs = np.asarray(data.calib.observations[:5])
+    action = agent.policy(agent.policy_params(state.agent), jnp.asarray(obs))
+    np.testing.assert_allclose(np.asarray(action), np_actor(state.agent.actor.params, obs), atol=1e-5)

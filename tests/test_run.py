@@ -65,8 +65,27 @@ def test_reload_restores_the_trained_state_and_the_same_data(toy):
 def test_theorem4_runs_on_two_trained_runs_in_return_units(toy):
     from cac_jax.coverage.theorem4 import theorem4_fraction
     out = theorem4_fraction(toy[1]["csac"], toy[1]["cql-tuned"])
-    assert 0.0 <= out["fraction"] <= 1.0 and out["points"] > 0
-    assert np.isfinite(out["mean_q_cql"]) and np.isfinite(out["mean_lower_bound"])
+    # by hand: seed 0's first critic of each run in a float64 numpy forward pass (test_rebrac's
+    # np_mlp), on each run's own calibration rows (cql-tuned's are normalised, csac's raw), Q-values
+    # divided by each run's reward scale; L = Q1_csac - q_alpha against Q1_cql
+    from test_rebrac import np_mlp
+    q = {}
+    for algo in ("csac", "cql-tuned"):
+        reloaded = run_lib.reload_run(toy[1][algo])
+        agent_state = jax.tree.map(lambda x: np.asarray(x)[0], reloaded.state.agent)  # seed 0
+        q1_params = jax.tree.map(lambda x: x[0], agent_state.critic.params)  # the first critic
+        rows = reloaded.run.data.calib
+        layer_norm = any(k.startswith("LayerNorm") for k in q1_params["params"])
+        x = np.concatenate([rows.observations, rows.actions], -1)
+        q[algo] = np_mlp(q1_params, x, layer_norm)[:, 0] / reloaded.run.reward_scale
+        if algo == "csac":
+            q_alpha, scale = float(agent_state.q_alpha), reloaded.run.reward_scale
+    lower = q["csac"] - q_alpha / scale
+    assert out["points"] == lower.size and out["q_alpha"] == q_alpha
+    assert out["fraction"] == pytest.approx(np.mean(lower >= q["cql-tuned"]), abs=1.0 / lower.size)
+    np.testing.assert_allclose([out["mean_lower_bound"], out["mean_q_cql"], out["median_gap"]],
+                               [lower.mean(), q["cql-tuned"].mean(), np.median(lower - q["cql-tuned"])], rtol=1e-4,
+                               atol=1e-4)
 
 
 def test_a_run_directory_with_old_field_names_reloads_and_resumes(toy, tmp_path):

@@ -4,6 +4,7 @@ import csv
 import json
 import os
 
+import numpy as np
 import pytest
 
 from experiments import sweep
@@ -31,7 +32,13 @@ def test_grid_runs_as_one_program_and_writes_every_file(dataset_file, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert [c["bc_weight"] for c in summary["cells"]] == [0.0, 2.0]
     for cell in summary["cells"]:
-        assert cell["ci95_low"] <= cell["score_mean"] <= cell["ci95_high"]
+        # the cell's numbers from its runs' own final scores (runs.csv): with two seeds x1, x2 a
+        # bootstrap mean is x1, (x1 + x2) / 2 or x2 with probabilities 1/4, 1/2, 1/4, so its 2.5% and
+        # 97.5% quantiles are the smaller and the larger score exactly
+        own = [float(r["final_score"]) for r in runs if float(r["bc_weight"]) == cell["bc_weight"]]
+        assert len(own) == 2 and cell["scores"] == own
+        assert cell["score_mean"] == pytest.approx(np.mean(own), rel=1e-12)
+        assert (cell["ci95_low"], cell["ci95_high"]) == (min(own), max(own))
     cov = summary["coverage"]
     assert len(cov["mean_coverage_per_run"]) == 4 and all(0.0 <= c <= 1.0 for c in cov["mean_coverage_per_run"])
     with open(out / "metrics.csv") as f:
