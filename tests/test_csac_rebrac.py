@@ -188,8 +188,9 @@ def test_short_run_through_the_trainer_and_grid_fields():
         assert np.all(np.isfinite(np.asarray(metrics[name]))), name
     # the last calibration (after the run's last update, with the trainer's key for it) is the exact
     # conformal quantile of the held-out scores of the final state (q_hat never enters the scores)
-    last_key = jax.random.split(jax.random.split(jax.random.fold_in(jax.random.split(jax.random.PRNGKey(0))[1], 1),
-                                                 2)[-1], 51)[-1]
+    _, run_key = jax.random.split(jax.random.PRNGKey(0))  # the trainer's run key (make_trainer's init)
+    period_key = jax.random.split(jax.random.fold_in(run_key, 1), 2)[-1]  # block 1, its second period
+    last_key = jax.random.split(period_key, 51)[-1]  # after the period's 50 updates: calibration's key
     nets = csac_rebrac.make_networks(agent.config, 11, 3)
     scores = csac_rebrac.calibration_scores(agent.config, nets, state.agent, data.calib, last_key)[0]
     scores = np.sort(np.asarray(scores, np.float64))
