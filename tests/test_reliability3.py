@@ -368,18 +368,25 @@ RACING_MAKER = textwrap.dedent("""
     from cac_jax.data import identity, load_dataset
     identity.CARDS_DIR = os.path.join(root, "cards")
     from cac_jax.generation import cards, make
-    real_make_named, real_write = make.make_named, cards.write_dataset
+    from cac_jax.training import runlock
+    real_make_named, real_write, real_holder = make.make_named, cards.write_dataset, runlock.FileLock.holder
 
     def tiny(name, path=None, **kwargs):  # the smallest recipe: 40 transitions, 1 reference episode
         return real_make_named(name, path, transitions=40, num_streams=2, workers=1, show_progress=False,
                                reference_episodes=1)
 
-    def slow_write(*args, **kwargs):  # the maker holds the lock for 2 s more: the other one must wait
+    def holder(self):  # read by a process finding the lock taken, just before it blocks on it
+        Path(root, f"blocked-{me}").touch()
+        return real_holder(self)
+
+    def write_once_the_other_waits(*args, **kwargs):  # so the two makers surely overlap
         print("writing", flush=True)
-        time.sleep(2.0)
+        deadline = time.time() + 20  # a maker that never waits (no lock) is let through after 20 s
+        while not list(Path(root).glob("blocked-*")) and time.time() < deadline:
+            time.sleep(0.01)
         return real_write(*args, **kwargs)
 
-    make.make_named, cards.write_dataset = tiny, slow_write
+    make.make_named, cards.write_dataset, runlock.FileLock.holder = tiny, write_once_the_other_waits, holder
     Path(root, f"ready-{me}").touch()  # both start together, imports done
     while len(list(Path(root).glob("ready-*"))) < 2:
         time.sleep(0.01)
