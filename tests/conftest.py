@@ -51,7 +51,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 SLOWEST_FIRST = ("test_baselines.py", "test_envs.py-hopper", "test_evaluate.py", "test_sharding.py",
                  "test_envs.py-walker2d", "test_csac_lcb.py", "test_groups.py", "test_bangbang.py", "test_cli.py",
                  "test_train.py", "test_generate.py", "test_sweep.py", "test_run.py", "test_csac.py",
-                 "test_envs.py-halfcheetah", "test_reliability.py", "test_coverage.py", "test_readme.py")
+                 "test_envs.py-halfcheetah", "test_reliability3.py", "test_reliability.py", "test_coverage.py",
+                 "test_readme.py")
 ENVS = ("halfcheetah", "hopper", "walker2d")
 ENV_OF_TEST = {"test_brax_wrappers_terminate_truncate_and_autoreset": "hopper"}
 
