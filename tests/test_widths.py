@@ -9,6 +9,7 @@ a = 1, where the data never goes. Rows are independent (critic_bc = 0: no row's 
 next row), so scores of disjoint row sets are exchangeable and the coverage of m fresh rows given
 a calibration set of n is BetaBinomial(m, k, n + 1 - k) (DESIGN.md, "Split-conformal quantile")."""
 import dataclasses
+import functools
 import math
 import warnings
 from fractions import Fraction
@@ -53,10 +54,20 @@ TRAIN, C0, C1, C2 = (jax.tree.map(jnp.asarray, behavior_problem(n, seed))
                      for n, seed in ((2000, 0), (400, 1), (1000, 2), (1000, 3)))
 
 
+@functools.lru_cache(maxsize=None)
+def _ratio_fn(cfg):
+    nets = csac_rebrac.make_networks(cfg, 1, 1)
+
+    def ratio(state, obs, act, off_s, off_a):
+        on = csac_rebrac.width_of(cfg, nets, state, obs, act)
+        return jnp.median(csac_rebrac.width_of(cfg, nets, state, off_s, off_a)) / jnp.median(on)
+
+    return jax.jit(ratio)
+
+
 def off_data_ratio(cfg, nets, state):
     """median sigma over (s, a) in [-1, 1] x [0.5, 1] / median sigma at the training rows."""
-    on = csac_rebrac.width_of(cfg, nets, state, jnp.asarray(TRAIN.observations), jnp.asarray(TRAIN.actions))
-    return float(jnp.median(csac_rebrac.width_of(cfg, nets, state, OFF_S, OFF_A)) / jnp.median(on))
+    return float(_ratio_fn(cfg)(state, TRAIN.observations, TRAIN.actions, OFF_S, OFF_A))
 
 
 def trained(cfg, agent, steps=300):
@@ -86,6 +97,7 @@ def assert_calibrated(cfg, nets, state, key=jax.random.PRNGKey(5)):
     k = math.ceil((n + 1) * (1 - Fraction(str(cfg.miscoverage))))
     covered = int(np.sum(np.asarray(score) <= q_hat))
     lo, hi = sps.betabinom.ppf([0.0005, 0.9995], m, k, n + 1 - k)
+    print(f"{cfg.width}: q_hat {q_hat:.3f}, {covered} of {m} fresh rows covered (99.9% interval {lo:.0f}-{hi:.0f})")
     assert math.isfinite(q_hat) and lo <= covered <= hi, (q_hat, covered, lo, hi)
     return covered / m
 
@@ -93,7 +105,7 @@ def assert_calibrated(cfg, nets, state, key=jax.random.PRNGKey(5)):
 def test_behavior_width_by_hand_and_validation():
     cfg = csac_rebrac.CSACReBRACConfig(width="behavior", width_scale=1.5, **SMALL)
     agent = csac_rebrac.make(cfg, 1, 1, behavior=exact_beta())
-    state = agent.init(jax.random.PRNGKey(0))
+    state = jax.jit(agent.init)(jax.random.PRNGKey(0))
     nets = csac_rebrac.make_networks(cfg, 1, 1)
     s, a = np.asarray(C1.observations[:50], np.float64), np.asarray(C1.actions[:50], np.float64)
     z = (np.arctanh(a) - (MEAN0 + MEAN1 * s)) / np.exp(LOG_STD0 + LOG_STD1 * s)
@@ -131,11 +143,11 @@ def test_behavior_width_bc_fit_is_approximate_grows_off_the_data_and_calibrates(
     with pytest.warns(UserWarning, match="APPROXIMATE beta"):
         agent = csac_rebrac.make(cfg, 1, 1, train_data=TRAIN)  # no behavior_dataset: a BC fit on TRAIN
     nets = csac_rebrac.make_networks(cfg, 1, 1)
-    state = agent.init(jax.random.PRNGKey(0))
+    state = jax.jit(agent.init)(jax.random.PRNGKey(0))
     assert float(state.width["exact"]) == 0.0
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the second build reuses the fit (no second warning, no refit)
-        again = csac_rebrac.make(cfg, 1, 1, train_data=TRAIN).init(jax.random.PRNGKey(0))
+        again = jax.jit(csac_rebrac.make(cfg, 1, 1, train_data=TRAIN).init)(jax.random.PRNGKey(0))
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state.width), jax.tree.leaves(again.width)))
     ratio = off_data_ratio(cfg, nets, state)
     print(f"behavior (BC fit): off-data / data median width {ratio:.1f}")
@@ -147,7 +159,7 @@ def test_rnd_width_grows_off_the_data_after_training_and_calibrates():
     cfg = csac_rebrac.CSACReBRACConfig(width="rnd", **SMALL)
     agent = csac_rebrac.make(cfg, 1, 1, train_data=TRAIN)
     nets = csac_rebrac.make_networks(cfg, 1, 1)
-    init = agent.init(jax.random.split(jax.random.PRNGKey(0))[0])  # the trainer's init key
+    init = jax.jit(agent.init)(jax.random.split(jax.random.PRNGKey(0))[0])  # the trainer's init key
     untrained = off_data_ratio(cfg, nets, init)
     error = lambda st: float(jnp.mean(csac_rebrac.rnd_error(nets, st.width, st.width.predictor.params,
                                                             TRAIN.observations, TRAIN.actions)))
@@ -177,7 +189,7 @@ def test_ensemble_default_is_unchanged_and_calibrates():
         np.testing.assert_allclose(got[key], value, rtol=1e-6, atol=1e-7, err_msg=key)
     cfg = csac_rebrac.CSACReBRACConfig(**SMALL)
     nets = csac_rebrac.make_networks(cfg, 1, 1)
-    state = csac_rebrac.make(cfg, 1, 1).init(jax.random.PRNGKey(0))
+    state = jax.jit(csac_rebrac.make(cfg, 1, 1).init)(jax.random.PRNGKey(0))
     assert type(state) is csac_rebrac.CSACReBRACState  # no width field: old checkpoints restore
     assert_calibrated(cfg, nets, state)
 
@@ -196,7 +208,7 @@ def test_committed_beta_is_shared_with_the_certificate_and_maps_normalised_obser
                             hidden=(8,), critic_hidden=(8,), num_critics=2)
     assert cfg.behavior_dataset == "hopper-medium"
     agent = agents.make_agent("csac-rebrac", 11, 3, config=cfg, obs_stats=stats)
-    state = agent.init(jax.random.PRNGKey(0))
+    state = jax.jit(agent.init)(jax.random.PRNGKey(0))
     nets = csac_rebrac.make_networks(cfg, 11, 3)
     mean, log_std = model.mean_log_std(raw)  # beta at the raw states, as the certificate evaluates it
     z = (np.arctanh(act.astype(np.float64)) - mean) / np.exp(log_std)
@@ -220,7 +232,7 @@ def test_build_run_fits_beta_on_the_training_split_of_a_mixture():
                             behavior_fit_steps=300, **SMALL)
     with pytest.warns(UserWarning, match="mixes several behaviour policies"):
         run = build_run("csac-rebrac", cfg, data)
-    state = run.agent.init(jax.random.PRNGKey(0))
+    state = jax.jit(run.agent.init)(jax.random.PRNGKey(0))
     assert float(state.width["exact"]) == 0.0
     fit = behavior_density.fit_gaussian_bc(run.data.train.observations, run.data.train.actions, steps=300)
     for a, b in zip(jax.tree.leaves(fit.params), jax.tree.leaves(state.width["beta"])):
