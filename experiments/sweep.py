@@ -109,21 +109,19 @@ def grid_cells(axes: dict, seeds: list[int]):
 
 
 def write_csv(path, rows):
+    """rows (dicts with the first row's keys) as a CSV file, atomically (a full disk: one line)."""
     if not rows:
         return
-    tmp = path + ".tmp"
-    with open(tmp, "w", newline="") as f:
+    from cac_jax.io import atomic_open
+    with atomic_open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
         w.writeheader()
         w.writerows(rows)
-    os.replace(tmp, path)
 
 
 def write_json(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
+    from cac_jax.io import atomic_write_json
+    atomic_write_json(path, obj, indent=2)
 
 
 def cell_summary(axes, hparams, cell, final_scores, diverged=()):
@@ -320,9 +318,13 @@ def main(argv=None):
         print(f"error: {err}", file=sys.stderr)
         return 2
     ckpt = Checkpointer(paths.checkpoints)
+    from cac_jax.io import DiskFull
     try:
         return _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, seed_col, cell,
                       env_name, eval_every, train_cfg, budget)
+    except DiskFull as err:  # one line; the last checkpoint and every file before the write are intact
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     finally:
         ckpt.close()
         lock.release()

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 from cac_jax import agents, normalization
 from cac_jax.training.checkpoint import Checkpointer, NoReadableCheckpoint, checkpoint_steps_on_disk
 from cac_jax.agents.domains import POSITIVE_INT, NON_NEGATIVE_INT, OPEN_UNIT, check_flags
-from cac_jax.io import atomic_open, atomic_write_json, check_writable_dir
+from cac_jax.io import DiskFull, atomic_open, atomic_write_json, check_writable_dir
 from cac_jax.training.runlock import RunDirBusy, RunDirLock
 from cac_jax.training.stopping import RESUME_EXIT, StopRequests, TimeBudget, resume_line
 from cac_jax.lab.csvlog import CsvLog
@@ -254,6 +254,9 @@ def main(argv=None):
         ckpt = Checkpointer(rundir.paths(run_dir).checkpoints)
         try:
             return _run(args, run_dir, config, ckpt, train_cfg, chunk, env_name, data, stats, agent)
+        except DiskFull as err:  # one line; the last checkpoint and every file before the write are intact
+            print(f"error: {err}", file=sys.stderr)
+            return 2
         finally:
             ckpt.close()
     finally:

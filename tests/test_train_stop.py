@@ -1,5 +1,6 @@
 """`experiments.train` stopped by --time-limit or SIGTERM: a checkpoint, one "resume with" line,
-exit status 75, and --resume continues to the bytes of an uncut run."""
+exit status 75, and --resume continues to the bytes of an uncut run; a full disk while
+checkpointing ends train and sweep with one line."""
 import os
 import signal
 import subprocess
@@ -80,3 +81,27 @@ def test_sigterm_stops_after_the_chunk_and_resumes_bit_identically(dataset_file,
     assert "SIGTERM: stopping training" in output and "Resume with:" in output and "Traceback" not in output
     assert cli.main([*args, "--resume"]) == 0
     assert_same_run(straight, run_dir)
+
+
+def test_a_full_disk_while_checkpointing_ends_train_and_sweep_in_one_line(dataset_file, tmp_path, monkeypatch, capsys):
+    from cac_jax.io import DiskFull
+    from cac_jax.training import checkpoint
+    from experiments import sweep
+
+    def full(self, step, state):
+        raise DiskFull(self.step_path(step), needed=12_345, free=0, what="the checkpoint")
+
+    monkeypatch.setattr(checkpoint.Checkpointer, "save", full)
+    assert cli.main(["--env", dataset_file, "--run-dir", str(tmp_path / "t"), *COMMON]) == 2
+    text = capsys.readouterr().err
+    err = [ln for ln in text.splitlines() if ln.startswith("error")]  # the rest is the progress bar
+    assert len(err) == 1 and err[0].startswith("error: no space left") and "12,345 bytes" in err[0], text
+    assert "Traceback" not in text
+    rc = sweep.main(["--env", dataset_file, "--algo", "td3bc", "--seeds", "1", "--steps", "100", "--log-every", "50",
+                     "--calib-every", "25", "--batch-size", "32", "--eval-episodes", "1",
+                     "--eval-env", "hopper", "--eval-backend", "gym", "--set", "hidden=(16, 16)",
+                     "--out", str(tmp_path), "--tag", "s"])
+    assert rc == 2
+    text = capsys.readouterr().err
+    err = [ln for ln in text.splitlines() if ln.startswith("error")]
+    assert len(err) == 1 and str(tmp_path / "s") in err[0] and "Traceback" not in text, text
