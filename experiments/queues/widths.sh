@@ -4,7 +4,7 @@
 #   bash experiments/queues/widths.sh ablation-hopper     # again on the same warm machine: resumes them
 #   ONE_SET="--set width=behavior --set actor_bc=0.01 --set critic_bc=0.01" \
 #     bash experiments/queues/widths.sh table-walker2d    # a dataset's row of the same-data table
-# Cells (csac-rebrac, hopper-medium, SEEDS seeds x STEPS updates, batch 1024, 100 MJX episodes at
+# Cells (CELLS, default "noconf ensemble behavior rnd"; csac-rebrac, hopper-medium, SEEDS seeds x STEPS updates, batch 1024, 100 MJX episodes at
 # STEPS/2 and STEPS, --certify): conformal=false (the ensemble without its term), and the conformal
 # term with width = ensemble / behavior / rnd. The four sweeps run as four processes on the one GPU
 # (each alone leaves it mostly idle at 2 seeds), each with --time-limit LIMIT: a sweep that does not
@@ -41,10 +41,14 @@ case $stage in
     common=(--env hopper-medium --algo csac-rebrac --seeds "$SEEDS" --steps "$STEPS" --eval-every $((STEPS / 2))
             --checkpoint-every $((STEPS / 10)) --batch-size 1024 --certify)
     label=$((STEPS / 1000))k
-    resumable_sweep "${common[@]}" --set conformal=false --tag "hopper-medium-csac-rebrac-noconf-$label" &
-    resumable_sweep "${common[@]}" --tag "hopper-medium-csac-rebrac-ensemble-$label" &
-    resumable_sweep "${common[@]}" --set width=behavior --tag "hopper-medium-csac-rebrac-behavior-$label" &
-    resumable_sweep "${common[@]}" --set width=rnd --tag "hopper-medium-csac-rebrac-rnd-$label" &
+    for cell in ${CELLS:-noconf ensemble behavior rnd}; do
+      case $cell in
+        noconf) flags=(--set conformal=false) ;;
+        ensemble) flags=() ;;
+        *) flags=(--set "width=$cell") ;;
+      esac
+      resumable_sweep "${common[@]}" "${flags[@]}" --tag "hopper-medium-csac-rebrac-$cell-$label" &
+    done
     wait
     ;;
   table-hopper|table-walker2d|table-halfcheetah)
