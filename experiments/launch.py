@@ -38,7 +38,8 @@ class SweepSpec(NamedTuple):
     (((field, (v1, v2, ...)), ...), fields the agent takes traced: `cac_jax.training.sharding.sweepable_fields`)
     times opts.seeds seeds starting at `seed`, with the config overrides `fixed` ("field=value", ...).
     Writes <run_dir>/{config,metrics,eval,runs,summary}: eval.csv has one row per run and evaluation,
-    with the run's seed and axis values. Not resumable: an interrupted sweep starts again from update 0.
+    with the run's seed and axis values. Resumable: a sweep interrupted after a checkpoint (its run_dir holds
+    checkpoints/) is continued with --resume, bit for bit.
     opts (for argv) as for RunSpec; train_args go to the sweep too (it takes --set, --batch-size,
     --calib-every, --calib-ratio, --log-every, --split-seed, --eval-env)."""
 
@@ -60,6 +61,9 @@ class SweepSpec(NamedTuple):
             cmd += ["--axis", f"{field}=" + ",".join(repr(float(v)) for v in values)]
         for override in self.fixed:
             cmd += ["--set", override]
+        from cac_jax.training.checkpoint import checkpoint_steps_on_disk
+        if checkpoint_steps_on_disk(os.path.join(self.run_dir, "checkpoints")):
+            cmd.append("--resume")
         return cmd + list(opts.train_args or [])
 
 

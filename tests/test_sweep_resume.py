@@ -144,3 +144,13 @@ def test_every_cell_diverging_stops_the_sweep(dataset_file, tmp_path, capsys):
     assert sweep.main(args) == 3
     assert "every run of the sweep diverged by update 50" in capsys.readouterr().err
     assert not (tmp_path / "x" / "summary.json").exists()
+
+
+def test_a_planned_sweep_resumes_once_it_has_a_checkpoint(tmp_path):
+    from types import SimpleNamespace
+    from experiments.launch import SweepSpec
+    spec = SweepSpec("grid", "hopper-medium", "csac", 1000, str(tmp_path / "g"))
+    opts = SimpleNamespace(seeds=2, eval_episodes=10, eval_backend="gym", train_args=[])
+    assert "--resume" not in spec.argv(opts)
+    os.makedirs(tmp_path / "g" / "checkpoints" / "500")  # a finished save is a bare-integer folder
+    assert "--resume" in spec.argv(opts)
