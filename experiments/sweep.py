@@ -13,6 +13,12 @@ runs.csv (final score per run), summary.json (per grid cell: mean, std and 95% b
 over seeds of the final score; the data's Monte Carlo value for the Q diagnosis), and for csac-lcb
 a held-out coverage check of the final intervals. `python -m experiments.reproduce grid` runs the
 paper's grid (miscoverage x alpha_q x actor_lr) as one such program (`experiments.launch.SweepSpec`).
+
+Long sweeps: a checkpoint after every --checkpoint-every updates (default --eval-every);
+--time-limit SECONDS stops before the chunk that would end past it, and SIGTERM / Ctrl-C after the
+chunk in flight, with exit status 75 and one "Resume with: ... --resume" line; --resume continues
+bit for bit. A run whose losses go non-finite is stopped alone (its last finite state kept, marked
+`diverged_at`); the others run on.
 """
 from __future__ import annotations
 
