@@ -354,11 +354,6 @@ def check_resume_meta(path: str, meta: dict) -> None:
                          f"{meta.get(field)!r} now); resume with the same flags, or start another --tag")
 
 
-def resume_command(argv_flags: list[str]) -> str:
-    flags = [a for a in argv_flags if a != "--resume"]
-    return " ".join(["python -m experiments.sweep", *flags, "--resume"])
-
-
 def read_progress(path: str) -> dict:
     """The sweep's bookkeeping beside its checkpoints ({} when there is none yet)."""
     try:
@@ -375,8 +370,7 @@ def _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, s
     from cac_jax.io import atomic_write_json
     from cac_jax.lab.csvlog import CsvLog
     from cac_jax.training.checkpoint import NoReadableCheckpoint
-    from cac_jax.training.run import state_template
-    from cac_jax.training.stopping import RESUME_EXIT, StopRequests, keep_finite_runs, resume_line
+    from cac_jax.training.stopping import StopRequests, keep_finite_runs, resume_command, resume_line
 
     num_runs = int(seed_col.shape[0])
     obs_dim, act_dim = run.data.train.obs_dim, run.data.train.act_dim
@@ -425,7 +419,6 @@ def _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, s
         if old.get("done") == done:  # else the progress file predates the checkpoint restored
             progress.update(old)
         progress["done"] = done
-        progress["diverged"] = {r: s for r, s in progress["diverged"].items() if s <= done}
         progress["resumed_at"] = progress.get("resumed_at", []) + [done]
         metrics_log.truncate_after(done)
         eval_log.truncate_after(done)
@@ -467,7 +460,8 @@ def _sweep(args, tag, paths, ckpt, dataset, run, config, axes, seeds, hparams, s
             expected = None if chunk_seconds is None else chunk_seconds + (eval_seconds if step % eval_every == 0 else 0)
             reason = stop.reason or ("--time-limit" if budget.no_room_for(expected) else None)
             if reason:
-                print(resume_line(resume_command(args.argv), done, args.steps, reason), flush=True)
+                print(resume_line(resume_command("experiments.sweep", args.argv), done, args.steps, reason),
+                      flush=True)
                 return RESUME_EXIT
             t0 = time.time()
             new_state, metrics = stop.wait_for(chunk, state, data_dev, hp_tree)

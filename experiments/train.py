@@ -32,7 +32,7 @@ from cac_jax.training.checkpoint import Checkpointer, NoReadableCheckpoint, chec
 from cac_jax.agents.domains import POSITIVE_INT, NON_NEGATIVE_INT, OPEN_UNIT, check_flags
 from cac_jax.io import DiskFull, atomic_open, atomic_write_json, check_writable_dir
 from cac_jax.training.runlock import RunDirBusy, RunDirLock
-from cac_jax.training.stopping import RESUME_EXIT, StopRequests, TimeBudget, resume_line
+from cac_jax.training.stopping import RESUME_EXIT, StopRequests, TimeBudget, resume_command, resume_line
 from cac_jax.lab.csvlog import CsvLog
 from cac_jax.training.overrides import parse_overrides
 from cac_jax.training.run import build_run, current_field_names, seed_keys_of, state_template
@@ -176,11 +176,11 @@ def check_resume_config(run_dir, config):
     if isinstance(old.get("algo_config"), dict) and old.get("algo") in agents.ALGORITHMS:
         # a run written before a config field was renamed resumes under the current names
         old["algo_config"] = current_field_names(old["algo"], old["algo_config"])
-    for field in ("env", "algo", "seeds", "seed", "train", "algo_config", "chunk", "calib_ratio", "split_seed",
-                  "certify_holdout"):
-        if json.dumps(old.get(field), sort_keys=True) != json.dumps(config.get(field), sort_keys=True):
-            raise ValueError(f"--resume: {field!r} differs from the run directory's config.json "
-                             f"({old.get(field)!r} there, {config.get(field)!r} now)")
+    field = rundir.first_differing_field(old, config, ("env", "algo", "seeds", "seed", "train", "algo_config",
+                                                       "chunk", "calib_ratio", "split_seed", "certify_holdout"))
+    if field is not None:
+        raise ValueError(f"--resume: {field!r} differs from the run directory's config.json "
+                         f"({old.get(field)!r} there, {config.get(field)!r} now)")
 
 
 def metric_rows(metrics):
@@ -218,12 +218,6 @@ def on_disk_after_divergence(ckpt) -> str:
     if step is None:
         return "no checkpoint was written (the first chunk diverged), so there is nothing to resume from"
     return f"the last good checkpoint on disk is that of update {step} ({ckpt.step_path(step)})"
-
-
-def resume_command(args) -> str:
-    """The command line that continues this run (the one that was run, with --resume)."""
-    flags = [a for a in (args.argv or []) if a != "--resume"]
-    return " ".join(["python -m experiments.train", *flags, "--resume"])
 
 
 def main(argv=None):
@@ -372,7 +366,7 @@ def _run(args, run_dir, config, ckpt, train_cfg, chunk, env_name, data, stats, a
             reason = stop.reason or ("--time-limit" if budget.no_room_for(chunk_seconds) else None)
             if reason:
                 bar.close()
-                print(resume_line(resume_command(args), done, args.steps, reason), flush=True)
+                print(resume_line(resume_command("experiments.train", args.argv), done, args.steps, reason), flush=True)
                 return RESUME_EXIT
             t0 = time.time()
             new_state, metrics = stop.wait_for(run_chunk, state, data_dev)

@@ -107,6 +107,12 @@ class TimeBudget:
         return self.elapsed() + seconds > self.limit - self.margin
 
 
+def resume_command(module: str, argv) -> str:
+    """The command line that continues a run: `python -m <module>` with the flags it was run with
+    (argv, without the program name) and --resume."""
+    return " ".join(["python -m", module, *[a for a in (argv or []) if a != "--resume"], "--resume"])
+
+
 def resume_line(command: str, done: int, steps: int, reason: str) -> str:
     """The one line printed when a run stops early: why, where, and the command that continues it."""
     return f"stopped at update {done} of {steps} ({reason}); checkpoint saved. Resume with: {command}"
