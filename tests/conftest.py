@@ -48,11 +48,10 @@ sys.path.insert(0, os.path.dirname(__file__))
 # own. Groups start slowest first (measured with --durations) so that the workers finish together;
 # files not listed follow in collection order. (xdist's own --dist loadgroup cannot be used: with
 # pytest 9 its group suffix no longer reaches the node ids.)
-SLOWEST_FIRST = ("test_baselines.py", "test_envs.py-hopper", "test_evaluate.py", "test_sharding.py",
-                 "test_envs.py-walker2d", "test_csac_lcb.py", "test_groups.py", "test_bangbang.py", "test_cli.py",
-                 "test_train.py", "test_generate.py", "test_sweep.py", "test_run.py", "test_csac.py",
-                 "test_envs.py-halfcheetah", "test_reliability3.py", "test_reliability.py", "test_coverage.py",
-                 "test_readme.py")
+SLOWEST_FIRST = ("test_groups.py", "test_csac_rebrac.py", "test_baselines.py", "test_reliability.py", "test_csac.py",
+                 "test_rebrac.py", "test_cli.py", "test_bangbang.py", "test_reliability2.py", "test_csac_lcb.py",
+                 "test_weighted_conformal.py", "test_widths.py", "test_coverage.py", "test_train.py",
+                 "test_layering.py", "test_reliability3.py", "test_custom_agent.py", "test_readme.py")
 ENVS = ("halfcheetah", "hopper", "walker2d")
 ENV_OF_TEST = {"test_brax_wrappers_terminate_truncate_and_autoreset": "hopper"}
 
@@ -93,12 +92,43 @@ SLOW_TESTS = ("test_brax_wrappers_terminate_truncate_and_autoreset", "test_bandi
               "test_behavior_width_exact_beta_grows_off_the_data_and_calibrates",
               "test_behavior_width_bc_fit_is_approximate_grows_off_the_data_and_calibrates",
               "test_rnd_width_grows_off_the_data_after_training_and_calibrates",
-              "test_ensemble_default_is_unchanged_and_calibrates")
+              "test_ensemble_default_is_unchanged_and_calibrates",
+              # whole runs through the trainer or a CLI (2026-12-22, so that `make test` stays under 5
+              # minutes cold): vmap-vs-solo and resume-vs-straight equivalences of whole runs, the
+              # learning checks, end-to-end commands and renders; 9-32 s each on the cold 2-core CPU.
+              # The unit checks of each update function (by-hand values, gradient isolation,
+              # validation) stay in the fast tier.
+              "test_csac_rebrac.py::test_independent_targets_keep_the_spread_off_the_data",
+              "test_csac_rebrac.py::test_short_run_through_the_trainer_and_grid_fields",
+              "test_cli.py::test_resume_is_bit_identical",
+              "test_csac_lcb.py::test_grid_rows_with_default_values_are_the_plain_solo_runs",
+              "test_csac_lcb.py::test_resume_in_chunks_is_bit_identical",
+              "test_train.py::test_vmapped_seed_equals_solo_run",
+              "test_train.py::test_unrolled_inner_loop_gives_the_same_run",
+              "test_policy_file.py::test_every_algorithms_loaded_policy_is_its_agents_policy",
+              "test_policy_file.py::test_a_finished_run_and_its_resume_export_every_seed",
+              "test_policy_file.py::test_the_render_command_writes_a_video_of_the_requested_size",
+              "test_weighted_conformal.py::test_certify_cli_on_a_tiny_run",
+              "test_groups.py::test_trainer_smoke_vmapped_seeds",
+              "test_bangbang.py::test_known_answer_bandit_lower_bound_changes_the_decision",
+              "test_bangbang.py::test_vmapped_seeds_equal_solo_runs",
+              "test_baselines.py::test_vmapped_seeds_equal_solo_runs",
+              "test_sweep.py::test_grid_runs_as_one_program_and_writes_every_file",
+              "test_rebrac.py::test_delayed_actor_and_vmap_equals_solo",
+              "test_rebrac.py::test_short_run_through_the_trainer",
+              "test_generate.py::test_medium_replay_rebuild_repeats_the_run_and_checks_the_medium_hash",
+              "test_generate.py::test_remade_dataset_is_checked_against_its_card",
+              "test_behavior_resume.py::test_resumed_gym_run_equals_the_uninterrupted_one")
+# Files that are whole runs throughout: the recorded-number regression of every algorithm (same seeds,
+# same numbers as the recorded runs) and the run directory's reload / Theorem 4 checks on trained runs.
+SLOW_FILES = ("test_refactor_invariance.py", "test_run.py")
 
 
 def is_slow(item) -> bool:
     name = item.name.partition("[")[0]
-    return name in SLOW_TESTS or any(f in getattr(item, "fixturenames", ()) for f in SLOW_FIXTURES)
+    file = os.path.basename(item.nodeid.partition("::")[0])
+    return (name in SLOW_TESTS or f"{file}::{name}" in SLOW_TESTS or file in SLOW_FILES
+            or any(f in getattr(item, "fixturenames", ()) for f in SLOW_FIXTURES))
 
 
 def pytest_configure(config):
