@@ -98,3 +98,15 @@ def test_no_public_name_shadows_a_submodule():
     import cac_jax
     submodules = {p.stem for p in (ROOT / "cac_jax").glob("*.py")} | {p.name for p in (ROOT / "cac_jax").iterdir() if p.is_dir()}
     assert not sorted(set(cac_jax.__all__) & submodules)
+
+
+def test_importing_the_envs_prints_nothing():
+    """mujoco.mjx prints 'Failed to import warp' to stdout where NVIDIA Warp is absent (this project
+    never uses it); cac_jax.envs swallows exactly those lines, so a command's output starts clean.
+    The child first checks that the bare import does print them here (else the test shows nothing)."""
+    bare = subprocess.run([sys.executable, "-c", "from mujoco import mjx"], cwd=ROOT, capture_output=True, text=True)
+    ours = subprocess.run([sys.executable, "-c", "import cac_jax.envs.base"], cwd=ROOT, capture_output=True,
+                          text=True, check=True)
+    if "Failed to import warp" not in bare.stdout:
+        pytest.skip("this mujoco finds Warp (or no longer prints when it is missing): nothing to swallow")
+    assert ours.stdout == "", ours.stdout

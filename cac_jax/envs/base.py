@@ -21,14 +21,24 @@ Everything is a pure function of its inputs, so `jax.vmap`/`jax.jit` and Brax's 
 from __future__ import annotations
 
 import abc
+import contextlib
+import io
 import os
 from typing import Dict
 
 import jax
 import jax.numpy as jnp
 import mujoco
-from brax.envs.base import Env, State
-from mujoco import mjx
+
+# Importing mujoco.mjx (brax imports it too) prints "Failed to import warp: ..." to stdout when the
+# optional NVIDIA Warp backend is not installed; this project never uses that backend, and the line
+# reads like an error on every command. Anything else printed at import still gets through.
+with contextlib.redirect_stdout(io.StringIO()) as _import_output:
+    from brax.envs.base import Env, State
+    from mujoco import mjx
+for _line in _import_output.getvalue().splitlines():
+    if not _line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+        print(_line)
 
 # Solver caps used when the caller does not choose: see `cac_jax.envs` for the measurements
 # behind them (parity with Gymnasium still passes, 3-4x faster than MuJoCo's 100/50 under vmap).
