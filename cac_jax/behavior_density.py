@@ -199,8 +199,17 @@ def committed_behavior(dataset_name: str):
     obs_dim, _ = ENV_DIMS[env]
     checked = "checked against the dataset card" if recorded is not None else "no card to check it against"
     return BehaviorModel(gaussian_mlp_apply, canonical_params(params, obs_dim, cfg.log_std_min, cfg.log_std_max),
-                         True, f"committed behaviour policy {policy_path(env, kind)} (sha256 {digest[:12]}, "
+                         True, f"committed behaviour policy {_shown(policy_path(env, kind))} (sha256 {digest[:12]}, "
                                f"{checked})"), None
+
+
+def _shown(path: str) -> str:
+    """A path inside this checkout relative to its root (datasets/policies/...), so that the source
+    string written into summaries and committed results names no machine's directories."""
+    import os
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    path = os.path.abspath(path)
+    return os.path.relpath(path, root) if path.startswith(root + os.sep) else path
 
 
 BC_LOG_STD_RANGE = (-5.0, 2.0)  # the log-std clip of the BC fit

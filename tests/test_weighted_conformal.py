@@ -380,6 +380,8 @@ def test_committed_behavior_is_the_actor_that_made_the_data():
 
     model, why = importance.committed_behavior("hopper-medium")
     assert why is None and model.exact and "hopper-medium.msgpack" in model.source
+    # named relative to the checkout, so summaries and committed results name no machine's directories
+    assert "committed behaviour policy datasets/policies/hopper-medium.msgpack (sha256" in model.source, model.source
     params, _, info = load_policy("hopper", "medium")
     spec = actor_spec(params, info["hidden"])
     ref = NumpyActor(spec["params"], spec["log_std_min"], spec["log_std_max"])
