@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from typing import Callable, NamedTuple, Optional
 
 import jax
@@ -206,7 +207,6 @@ def committed_behavior(dataset_name: str):
 def _shown(path: str) -> str:
     """A path inside this checkout relative to its root (datasets/policies/...), so that the source
     string written into summaries and committed results names no machine's directories."""
-    import os
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     path = os.path.abspath(path)
     return os.path.relpath(path, root) if path.startswith(root + os.sep) else path
