@@ -101,12 +101,12 @@ def test_no_public_name_shadows_a_submodule():
 
 
 def test_importing_the_envs_prints_nothing():
-    """mujoco.mjx prints 'Failed to import warp' to stdout where NVIDIA Warp is absent (this project
-    never uses it); cac_jax.envs swallows exactly those lines, so a command's output starts clean.
-    The child first checks that the bare import does print them here (else the test shows nothing)."""
-    bare = subprocess.run([sys.executable, "-c", "from mujoco import mjx"], cwd=ROOT, capture_output=True, text=True)
-    ours = subprocess.run([sys.executable, "-c", "import cac_jax.envs.base"], cwd=ROOT, capture_output=True,
-                          text=True, check=True)
-    if "Failed to import warp" not in bare.stdout:
-        pytest.skip("this mujoco finds Warp (or no longer prints when it is missing): nothing to swallow")
-    assert ours.stdout == "", ours.stdout
+    """mujoco.mjx prints 'Failed to import warp: ...' to stdout on import where NVIDIA Warp is absent
+    (its warp/__init__.py; this project never uses Warp); cac_jax.envs swallows exactly those lines, so
+    a command's output starts clean. The child reports on stderr whether mjx found Warp: where it did,
+    mjx printed nothing and there was nothing to swallow."""
+    code = "import sys, cac_jax.envs.base; from mujoco.mjx import warp; print(warp.WARP_INSTALLED, file=sys.stderr)"
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    if out.stderr.strip().endswith("True"):
+        pytest.skip("this mujoco found NVIDIA Warp, so mjx printed nothing to swallow")
+    assert out.stdout == "", out.stdout
