@@ -48,10 +48,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 # own. Groups start slowest first (measured with --durations) so that the workers finish together;
 # files not listed follow in collection order. (xdist's own --dist loadgroup cannot be used: with
 # pytest 9 its group suffix no longer reaches the node ids.)
-SLOWEST_FIRST = ("test_groups.py", "test_csac_rebrac.py", "test_baselines.py", "test_reliability.py", "test_csac.py",
-                 "test_rebrac.py", "test_cli.py", "test_bangbang.py", "test_reliability2.py", "test_csac_lcb.py",
-                 "test_weighted_conformal.py", "test_widths.py", "test_coverage.py", "test_train.py",
-                 "test_layering.py", "test_reliability3.py", "test_custom_agent.py", "test_readme.py")
+SLOWEST_FIRST = ("test_baselines.py", "test_groups.py", "test_bangbang.py", "test_csac_rebrac.py",
+                 "test_csac.py", "test_reliability.py", "test_weighted_conformal.py", "test_csac_lcb.py",
+                 "test_widths.py", "test_rebrac.py", "test_coverage.py", "test_reliability2.py",
+                 "test_layering.py", "test_reliability3.py", "test_behavior_resume.py", "test_readme.py",
+                 "test_custom_agent.py", "test_train.py", "test_generate.py", "test_sweep.py",
+                 "test_conformal.py", "test_policy_file.py", "test_cli.py", "test_sharding.py",
+                 "test_contract.py", "test_evaluate.py", "test_envs.py")
 ENVS = ("halfcheetah", "hopper", "walker2d")
 ENV_OF_TEST = {"test_brax_wrappers_terminate_truncate_and_autoreset": "hopper"}
 
@@ -76,7 +79,8 @@ def group_of(nodeid: str) -> str:
 # subprocess). `make test` leaves them out so that it stays a few minutes; they are marked here, by
 # the fixture that compiles the program or by name, so that a new test using those fixtures joins
 # the tier without a decorator.
-SLOW_FIXTURES = ("parity", "mjx_seeds", "four_devices")
+SLOW_FIXTURES = ("parity", "mjx_seeds", "four_devices",
+                 "finished_run")  # a whole `experiments.train` run (test_cli.py, test_policy_file.py)
 SLOW_TESTS = ("test_brax_wrappers_terminate_truncate_and_autoreset", "test_bandit_policy_finds_best_action",
               # long-run reliability (2026-12-22): whole sweeps and runs cut and resumed, child processes
               # racing, a real tmpfs filled, every checkpoint garbled; each 15-40 s on the 2-core CPU
@@ -118,7 +122,14 @@ SLOW_TESTS = ("test_brax_wrappers_terminate_truncate_and_autoreset", "test_bandi
               "test_rebrac.py::test_short_run_through_the_trainer",
               "test_generate.py::test_medium_replay_rebuild_repeats_the_run_and_checks_the_medium_hash",
               "test_generate.py::test_remade_dataset_is_checked_against_its_card",
-              "test_behavior_resume.py::test_resumed_gym_run_equals_the_uninterrupted_one")
+              "test_behavior_resume.py::test_resumed_gym_run_equals_the_uninterrupted_one",
+              "test_csac_lcb.py::test_bc_weight_and_diversity_weight_act",  # the last user of its grid fixture
+              "test_groups.py::test_equal_group_thresholds_reduce_to_csac",
+              "test_train.py::test_chunks_do_not_retrace_and_equal_one_scan",
+              # `experiments.train` end to end: NaN stops, a failing evaluation, Gymnasium evaluation
+              "test_cli.py::test_nan_stops_the_run_and_keeps_the_last_good_checkpoint",
+              "test_cli.py::test_the_checkpoint_is_saved_before_a_failing_evaluation",
+              "test_cli.py::test_evaluation_in_gymnasium_writes_scores_and_plot")
 # Files that are whole runs throughout: the recorded-number regression of every algorithm (same seeds,
 # same numbers as the recorded runs) and the run directory's reload / Theorem 4 checks on trained runs.
 SLOW_FILES = ("test_refactor_invariance.py", "test_run.py")
