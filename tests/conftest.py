@@ -77,26 +77,28 @@ def group_of(nodeid: str) -> str:
 # MJX physics programs (one-step parity with Gymnasium for each env, the Brax wrappers, MJX
 # evaluation), the bandit learning checks of the baselines and the 4-device sharded sweep (a
 # subprocess). `make test` leaves them out so that it stays a few minutes; they are marked here, by
-# the fixture that compiles the program or by name, so that a new test using those fixtures joins
-# the tier without a decorator.
+# the fixture that compiles the program, by "file::test name" (SLOW_TESTS) or by file (SLOW_FILES),
+# so that a new test using those fixtures joins the tier without a decorator.
 SLOW_FIXTURES = ("parity", "mjx_seeds", "four_devices",
                  "finished_run")  # a whole `experiments.train` run (test_cli.py, test_policy_file.py)
-SLOW_TESTS = ("test_brax_wrappers_terminate_truncate_and_autoreset", "test_bandit_policy_finds_best_action",
+SLOW_TESTS = ("test_envs.py::test_brax_wrappers_terminate_truncate_and_autoreset",
+              "test_baselines.py::test_bandit_policy_finds_best_action",
               # long-run reliability (2026-12-22): whole sweeps and runs cut and resumed, child processes
               # racing, a real tmpfs filled, every checkpoint garbled; each 15-40 s on the 2-core CPU
-              "test_time_limit_stops_with_a_checkpoint_and_resume_gives_the_uncut_bytes",
-              "test_resume_refuses_a_changed_flag_and_an_empty_directory",
-              "test_a_diverging_cell_is_stopped_alone", "test_every_cell_diverging_stops_the_sweep",
-              "test_time_limit_stops_after_a_chunk_and_resumes_bit_identically",
-              "test_a_full_disk_while_checkpointing_ends_train_and_sweep_in_one_line",
-              "test_resume_with_every_checkpoint_garbled_refuses_in_one_line_and_changes_nothing",
-              "test_a_real_full_disk_refuses_in_one_line_and_prints_nothing_else",
-              "test_two_processes_making_one_dataset_make_it_once",
+              "test_sweep_resume.py::test_time_limit_stops_with_a_checkpoint_and_resume_gives_the_uncut_bytes",
+              "test_sweep_resume.py::test_resume_refuses_a_changed_flag_and_an_empty_directory",
+              "test_sweep_resume.py::test_a_diverging_cell_is_stopped_alone",
+              "test_sweep_resume.py::test_every_cell_diverging_stops_the_sweep",
+              "test_train_stop.py::test_time_limit_stops_after_a_chunk_and_resumes_bit_identically",
+              "test_train_stop.py::test_a_full_disk_while_checkpointing_ends_train_and_sweep_in_one_line",
+              "test_reliability3.py::test_resume_with_every_checkpoint_garbled_refuses_in_one_line_and_changes_nothing",
+              "test_reliability3.py::test_a_real_full_disk_refuses_in_one_line_and_prints_nothing_else",
+              "test_reliability3.py::test_two_processes_making_one_dataset_make_it_once",
               # the widths' learning checks on the 1-d problem (training, then coverage of fresh rows)
-              "test_behavior_width_exact_beta_grows_off_the_data_and_calibrates",
-              "test_behavior_width_bc_fit_is_approximate_grows_off_the_data_and_calibrates",
-              "test_rnd_width_grows_off_the_data_after_training_and_calibrates",
-              "test_ensemble_default_is_unchanged_and_calibrates",
+              "test_widths.py::test_behavior_width_exact_beta_grows_off_the_data_and_calibrates",
+              "test_widths.py::test_behavior_width_bc_fit_is_approximate_grows_off_the_data_and_calibrates",
+              "test_widths.py::test_rnd_width_grows_off_the_data_after_training_and_calibrates",
+              "test_widths.py::test_ensemble_default_is_unchanged_and_calibrates",
               # whole runs through the trainer or a CLI (2026-12-22, so that `make test` stays under 5
               # minutes cold): vmap-vs-solo and resume-vs-straight equivalences of whole runs, the
               # learning checks, end-to-end commands and renders; 9-32 s each on the cold 2-core CPU.
@@ -138,7 +140,7 @@ SLOW_FILES = ("test_refactor_invariance.py", "test_run.py")
 def is_slow(item) -> bool:
     name = item.name.partition("[")[0]
     file = os.path.basename(item.nodeid.partition("::")[0])
-    return (name in SLOW_TESTS or f"{file}::{name}" in SLOW_TESTS or file in SLOW_FILES
+    return (f"{file}::{name}" in SLOW_TESTS or file in SLOW_FILES
             or any(f in getattr(item, "fixturenames", ()) for f in SLOW_FIXTURES))
 
 
